@@ -1,0 +1,1 @@
+"""Numba tap simulator of the compaction model and a synthetic confocal renderer."""
