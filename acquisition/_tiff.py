@@ -327,6 +327,9 @@ class TiffFileSource(_Source):
         self._fh = None
         self._arr = None
 
+    def __del__(self):
+        self.close()
+
 
 class TiffFolderSource(_Source):
     """One TIFF file per tap."""

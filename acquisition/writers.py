@@ -190,7 +190,8 @@ def _write_tiff_folder(path, images, first, side, *, format, overwrite, compress
             if ij:
                 tifffile.imwrite(f, img, compression=compression, **_imagej_kwargs(first, side))
             else:
-                tifffile.imwrite(f, img, compression=compression)
+                tifffile.imwrite(f, img, compression=compression, photometric="minisblack",
+                                 metadata={"axes": "ZYX" if img.ndim == 3 else "YX"})
         write_sidecar(tmp / SIDECAR_NAME, side)
 
 
@@ -231,6 +232,7 @@ def _write_single_tiff(path, images, first, side, *, format, overwrite, compress
             if first.ndim == 3:
                 md.update(PhysicalSizeZ=dz, PhysicalSizeZUnit="µm")
             tifffile.imwrite(tmp, planes(), shape=shape, dtype=first.dtype, ome=True, metadata=md,
+                             photometric="minisblack",
                              compression=compression, bigtiff=int(np.prod(shape)) * first.dtype.itemsize > 2**31)
         write_sidecar(tmp_side, side)
 

@@ -26,7 +26,18 @@ def _available_benchmarks():
         yield name, module
 
 
+def _demo_placeholder(args) -> int:
+    print("tapjump demo: the end-to-end demo (simulate -> render -> track -> score) is not built yet.\n"
+          "What works today is listed below; see README.md.\n")
+    from .cli import build_parser
+
+    build_parser().print_help()
+    return 0
+
+
 def register(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("demo", help="the end-to-end demo (not built yet: prints what works)")
+    d.set_defaults(func=_demo_placeholder)
     p = sub.add_parser("bench", help="run a benchmark (speed and accuracy figures, not a test)",
                        description="Benchmarks print and save their figures; run one by name.")
     bsub = p.add_subparsers(dest="benchmark", metavar="BENCHMARK")
