@@ -96,6 +96,12 @@ class TiffInfo:
 
 def _check_complete(tif, series, path) -> None:
     size = tif.filehandle.size
+    n_pages = len(tif.pages)  # walks the whole IFD chain: a cut chain logs an error (caught by tiff_guard)
+    ij = tif.imagej_metadata if tif.is_imagej else None
+    if ij and int(ij.get("images", n_pages)) != n_pages:
+        raise SequenceError(path, f"the file is truncated: ImageJ metadata announce {ij['images']} image planes "
+                            f"but the file holds {n_pages}",
+                            "re-copy or re-export the file; a truncated transfer is the usual cause")
     if series.dataoffset is not None:
         if series.dataoffset + series.nbytes > size:
             raise SequenceError(path, f"the file is truncated: image data need {series.dataoffset + series.nbytes} "
@@ -368,7 +374,7 @@ def tap_numbers_from_names(files: list[Path], folder) -> list[int]:
     lengths = {len(t) for t in tokens}
     if len(lengths) == 1:
         n = lengths.pop()
-        varying = [k for k in range(1, n, 2) if len({int(t[k]) for t in tokens}) > 1]
+        varying = [k for k in range(1, n, 2) if len({t[k] for t in tokens}) > 1]
         fixed_text_ok = all(len({t[k] for t in tokens}) == 1 for k in range(0, n, 2))
         if len(varying) == 1 and fixed_text_ok:
             return [int(t[varying[0]]) for t in tokens]

@@ -60,7 +60,11 @@ class ZarrSource(_Source):
     def _array(self):
         if self._arr is None:
             node = _open(self.path)
-            self._arr = node[self._array_path] if self._array_path else node
+            try:
+                self._arr = node[self._array_path] if self._array_path else node
+            except Exception as exc:
+                raise SequenceError(self.path, f"cannot open array {self._array_path!r} ({type(exc).__name__}: {exc})",
+                                    "re-convert the store from the original files") from None
         return self._arr
 
     def read(self, i: int) -> np.ndarray:
@@ -86,7 +90,17 @@ class ZarrSource(_Source):
 
 
 def open_zarr(path: Path, *, axes: str | None = None):
-    """Inspect a zarr store; returns (source, taps-or-None, voxel_um, origin_um, attrs_meta, kind)."""
+    """Inspect a zarr store; returns (source, tapjump attrs, voxel_um, origin_um, kind, axes, shape)."""
+    try:
+        return _open_zarr(path, axes=axes)
+    except SequenceError:
+        raise
+    except Exception as exc:  # damaged metadata surfaces as many exception types inside zarr
+        raise SequenceError(path, f"the zarr store's metadata are damaged ({type(exc).__name__}: {exc})",
+                            "re-convert the store from the original files") from None
+
+
+def _open_zarr(path: Path, *, axes: str | None = None):
     node = _open(path)
     import zarr
 

@@ -157,6 +157,12 @@ def write_sequence(path: str | os.PathLike, images: Iterable[np.ndarray], *, tap
     origin_um = _check_vec(origin_um, "origin_um", path)
     side = _sidecar_dict(taps, voxel_um, origin_um, diameter_um, container, gamma, provenance, z_floor_um)
     first, images = _peek(images)
+    if min(first.shape[-2:]) < 2:
+        raise SequenceError(path, f"images of shape {first.shape} have fewer than 2 pixels along Y or X",
+                            "write images at least 2 x 2 pixels wide (TIFF readers mistake 1-pixel axes for samples)")
+    if first.ndim == 3 and first.shape[0] == 1:
+        raise SequenceError(path, f"a one-slice stack {first.shape} is a single section in every format read back",
+                            "pass (Y, X) images (e.g. image[0]) for single sections")
     if first.ndim == 3 and math.isnan(voxel_um[0]):
         raise SequenceError(path, "dz is NaN for 3D stacks", "give the focal step dz in voxel_um")
     images = _checked_images(images, len(taps), path)
