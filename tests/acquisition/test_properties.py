@@ -110,14 +110,15 @@ def test_truncation_anywhere_is_an_error_or_exact(data, fmt, compression):
         raw = f.read_bytes()
         cut = data.draw(st.integers(0, len(raw) - 1))
         f.write_bytes(raw[:cut])
-        with pytest.raises(aq.SequenceError) as exc:
+        try:
             got, _ = _read_all(out)
-            # a cut that only removed trailing bytes without data would leave exact data: not possible here,
-            # since tifffile writes the pixel data last or the IFD chain after it; fail loudly if it happens
-            for g, w in zip(got, imgs):
-                np.testing.assert_array_equal(g, w)
-            raise AssertionError(f"truncating {f.name} at {cut}/{len(raw)} bytes was not detected")
-        assert str(f) in str(exc.value) and "Fix:" in str(exc.value)
+        except aq.SequenceError as exc:
+            assert str(f) in str(exc) and "Fix:" in str(exc)
+            return
+        # only a cut inside trailing tag values of the last IFD can leave every pixel intact
+        assert cut > len(raw) - 64, f"truncating {f.name} at {cut}/{len(raw)} bytes was not detected"
+        for g, w in zip(got, imgs):
+            np.testing.assert_array_equal(g, w)
     finally:
         shutil.rmtree(d)
 
