@@ -67,6 +67,29 @@ class ZarrSource(_Source):
                                     "re-convert the store from the original files") from None
         return self._arr
 
+    @staticmethod
+    def _read_slabs(arr, key):
+        """``arr[key]`` decoded one chunk slab at a time into one output array.
+
+        Reading a whole tap at once lets zarr decode all its chunks concurrently,
+        which holds several chunk buffers (and per-thread allocator arenas) on top
+        of the output; slab by slab the overhead stays near one chunk.
+        """
+        axis = next((k for k, v in enumerate(key) if isinstance(v, slice)), None)
+        if axis is None:
+            return np.asarray(arr[tuple(key)])
+        shape = tuple(arr.shape[k] for k, v in enumerate(key) if isinstance(v, slice))
+        out = np.empty(shape, dtype=arr.dtype)
+        step = arr.chunks[axis]
+        out_axis = sum(isinstance(v, slice) for v in key[:axis])
+        for start in range(0, arr.shape[axis], step):
+            sub = list(key)
+            sub[axis] = slice(start, min(start + step, arr.shape[axis]))
+            dst = [slice(None)] * out.ndim
+            dst[out_axis] = sub[axis]
+            out[tuple(dst)] = arr[tuple(sub)]
+        return out
+
     def read(self, i: int) -> np.ndarray:
         arr = self._array()
         key, kept = [], []
@@ -80,13 +103,18 @@ class ZarrSource(_Source):
                 kept.append(a)
             else:
                 key.append(0)
+        import zarr
+
         try:
-            data = np.asarray(arr[tuple(key)])
+            # One decode thread: zarr's default pool keeps a malloc arena per thread, which grows the
+            # resident memory by several chunks; parallel work goes over taps (dask), not within one.
+            with zarr.config.set({"threading.max_workers": 1}):
+                data = self._read_slabs(arr, key)
         except Exception as exc:
             raise SequenceError(self.path, f"cannot decode tap image {i} ({type(exc).__name__}: {exc})",
                                 "the store is damaged; re-convert it from the original files") from None
         perm = [kept.index(a) for a in "ZYX" if a in kept]
-        return np.array(data.transpose(perm), copy=True)
+        return np.ascontiguousarray(data.transpose(perm))  # zarr returns a fresh array: no second copy
 
 
 def open_zarr(path: Path, *, axes: str | None = None):

@@ -101,7 +101,7 @@ def _peek(images):
 def write_sequence(path: str | os.PathLike, images: Iterable[np.ndarray], *, taps, voxel_um,
                    origin_um=(0.0, 0.0, 0.0), diameter_um: float | None = None, container=None, gamma=None,
                    provenance: dict | None = None, format: str = "tiff-folder", overwrite: bool = True,
-                   compression: str | None = "zlib", chunk_mb: float = 8.0, z_floor_um: float | None = None) -> Path:
+                   compression: str | None = "zlib", chunk_mb: float = 4.0, z_floor_um: float | None = None) -> Path:
     """Write a tap sequence, one image per tap, atomically.
 
     Parameters
