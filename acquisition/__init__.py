@@ -3,9 +3,11 @@
 The main entry point is :func:`open_sequence`, which returns a lazy
 :class:`TapSequence` for a folder of per-tap TIFF files, one multi-dimensional
 TIFF (ImageJ hyperstack, OME-TIFF) or a zarr / OME-Zarr store;
-:func:`write_sequence` writes the same formats.
+:func:`write_sequence` writes the same formats, and :mod:`acquisition.taplog`
+reads the accelerometer trace that gives each tap's intensity Gamma.
 """
 
+from . import taplog
 from .errors import ParameterError, SequenceError, TapjumpError
 from .io import open_sequence
 from .metadata import Container, SequenceMeta, read_sidecar
@@ -14,5 +16,5 @@ from .writers import FORMATS, write_sequence
 
 __all__ = [
     "open_sequence", "write_sequence", "TapSequence", "SequenceMeta", "Container", "read_sidecar",
-    "FORMATS", "SequenceError", "SequenceGapWarning", "TapjumpError", "ParameterError",
+    "FORMATS", "SequenceError", "SequenceGapWarning", "TapjumpError", "ParameterError", "taplog",
 ]
