@@ -1,0 +1,663 @@
+"""Numba kernels of the tap simulator (plain arrays in, plain arrays out; units of R).
+
+Nothing here validates its arguments: :mod:`simulation.tap` does that.  Every
+kernel is serial, so results never depend on the number of numba threads; the
+only randomness is :func:`uniform`, a counter-based hash of
+``(seed, stream, a, b)``, so a run is reproducible from its seed whatever order
+or process computes it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+
+#: Random streams (the second counter of :func:`uniform`).
+STREAM_GAS = 1
+STREAM_NOISE = 2
+STREAM_INHIBIT = 3
+
+#: Contact tolerance: |r_ij| < 2 (1 + CONTACT_TOL) is a contact (relative).
+CONTACT_TOL = 1e-9
+#: A pair closer than 2 (1 - OVERLAP_TOL) after a move makes the move be undone.
+OVERLAP_TOL = 1e-11
+#: |v*| below this (fraction of g) means the sphere is supported.
+V_TOL = 1e-10
+#: Moves shorter than this (R) count as no move.
+MOVE_TOL = 1e-13
+
+
+@njit(cache=True, inline="always")
+def _mix(x):
+    x = (x ^ (x >> _S30)) * _M1
+    x = (x ^ (x >> _S27)) * _M2
+    return x ^ (x >> _S31)
+
+
+@njit(cache=True)
+def uniform(seed, stream, a, b, c):
+    """Uniform number in (0, 1) from the counters (splitmix64 finaliser, 53 bits)."""
+    h = _mix(np.uint64(seed) + _GOLDEN)
+    h = _mix(h ^ (np.uint64(stream) * _GOLDEN))
+    h = _mix(h ^ (np.uint64(a) + _GOLDEN))
+    h = _mix(h ^ (np.uint64(b) * _M1 + _GOLDEN))
+    h = _mix(h ^ (np.uint64(c) * _M2 + _GOLDEN))
+    return ((h >> _S11).item() + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True, inline="always")
+def _wrap_d(d, L):
+    if d > 0.5 * L:
+        return d - L
+    if d < -0.5 * L:
+        return d + L
+    return d
+
+
+@njit(cache=True)
+def build_cells(pos, L, nc, cs, zmax_cells):
+    """Counting-sort the spheres into columns ``nc x nc`` and layers of side ``cs``.
+
+    Returns ``(start, items, cell_of, nz)``; cells are numbered
+    ``(iz * nc + iy) * nc + ix`` so walking them in order goes bottom to top.
+    """
+    n = pos.shape[0]
+    zmax = 0.0
+    for i in range(n):
+        if pos[i, 2] > zmax:
+            zmax = pos[i, 2]
+    nz = int(zmax / cs) + 1
+    if nz > zmax_cells:
+        nz = zmax_cells
+    ncell = nc * nc * nz
+    cell_of = np.empty(n, np.int64)
+    count = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        ix = int(pos[i, 0] / cs)
+        iy = int(pos[i, 1] / cs)
+        iz = int(pos[i, 2] / cs)
+        if ix >= nc:
+            ix = nc - 1
+        if iy >= nc:
+            iy = nc - 1
+        if ix < 0:
+            ix = 0
+        if iy < 0:
+            iy = 0
+        if iz >= nz:
+            iz = nz - 1
+        if iz < 0:
+            iz = 0
+        c = (iz * nc + iy) * nc + ix
+        cell_of[i] = c
+        count[c + 1] += 1
+    for c in range(ncell):
+        count[c + 1] += count[c]
+    start = count.copy()
+    fill = count[:-1].copy()
+    items = np.empty(n, np.int64)
+    for i in range(n):
+        c = cell_of[i]
+        items[fill[c]] = i
+        fill[c] += 1
+    return start, items, cell_of, nz
+
+
+@njit(cache=True)
+def _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc):
+    """Indices of spheres within sqrt(rcut2) of sphere i (minimum image); returns the count."""
+    c = cell_of[i]
+    ix = c % nc
+    iy = (c // nc) % nc
+    iz = c // (nc * nc)
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    m = 0
+    for ddz in range(-1, 2):
+        jz = iz + ddz
+        if jz < 0 or jz >= nz:
+            continue
+        for ddy in range(-1, 2):
+            jy = (iy + ddy) % nc
+            for ddx in range(-1, 2):
+                jx = (ix + ddx) % nc
+                cc = (jz * nc + jy) * nc + jx
+                for q in range(start[cc], start[cc + 1]):
+                    k = items[q]
+                    if k == i:
+                        continue
+                    dx = _wrap_d(xi - pos[k, 0], L)
+                    dy = _wrap_d(yi - pos[k, 1], L)
+                    dz = zi - pos[k, 2]
+                    if dx * dx + dy * dy + dz * dz < rcut2 and m < maxc:
+                        cand[m] = k
+                        m += 1
+    return m
+
+
+@njit(cache=True)
+def descent_direction(nrm, m, out, act):
+    """Constrained steepest descent v* = argmin |v - g|^2 subject to n_k . v >= 0.
+
+    ``nrm[:m]`` are unit contact normals pointing from the partner to the
+    sphere, g = (0, 0, -1).  The minimiser is the projection of g on the face
+    of the feasible cone it falls in; it is found by enumerating the active
+    sets of size 0 (free fall), 1 (rolling on one sphere) and 2 (rolling in
+    the groove of two); the cheapest feasible candidate is the optimum.  If
+    none is feasible v* = 0 and the sphere is supported (the vertical lies in
+    the cone of its contact normals).  Writes v* into ``out`` and the active
+    set into ``act`` (``act[0]`` = 0 free fall or supported, 1 one contact
+    ``act[1]``, 2 the groove of ``act[1]`` and ``act[2]``); returns |v*|.
+    """
+    act[0] = 0
+    act[1] = -1
+    act[2] = -1
+    tol = -1e-12
+    free = True
+    for k in range(m):
+        if nrm[k, 2] > 1e-12:
+            free = False
+            break
+    if free:
+        out[0] = 0.0
+        out[1] = 0.0
+        out[2] = -1.0
+        return 1.0
+    best = 2.0
+    ba = -1
+    bb = -1
+    bx = 0.0
+    by = 0.0
+    bz = 0.0
+    for a in range(m):
+        nz = nrm[a, 2]
+        if nz <= 0.0:
+            continue
+        cost = nz * nz
+        if cost >= best:
+            continue
+        vx = nz * nrm[a, 0]
+        vy = nz * nrm[a, 1]
+        vz = -1.0 + nz * nz
+        ok = True
+        for k in range(m):
+            if k != a and nrm[k, 0] * vx + nrm[k, 1] * vy + nrm[k, 2] * vz < tol:
+                ok = False
+                break
+        if ok:
+            best = cost
+            ba = a
+            bx = vx
+            by = vy
+            bz = vz
+    for a in range(m):
+        for b in range(a + 1, m):
+            tx = nrm[a, 1] * nrm[b, 2] - nrm[a, 2] * nrm[b, 1]
+            ty = nrm[a, 2] * nrm[b, 0] - nrm[a, 0] * nrm[b, 2]
+            tz = nrm[a, 0] * nrm[b, 1] - nrm[a, 1] * nrm[b, 0]
+            tn = np.sqrt(tx * tx + ty * ty + tz * tz)
+            if tn < 1e-9:
+                continue
+            tx /= tn
+            ty /= tn
+            tz /= tn
+            cost = 1.0 - tz * tz
+            if cost >= best:
+                continue
+            vx = -tz * tx
+            vy = -tz * ty
+            vz = -tz * tz
+            ok = True
+            for k in range(m):
+                if nrm[k, 0] * vx + nrm[k, 1] * vy + nrm[k, 2] * vz < tol:
+                    ok = False
+                    break
+            if ok:
+                best = cost
+                ba = a
+                bb = b
+                bx = vx
+                by = vy
+                bz = vz
+    if best >= 1.0 + 1e-15 or best == 2.0:
+        out[0] = 0.0
+        out[1] = 0.0
+        out[2] = 0.0
+        return 0.0
+    out[0] = bx
+    out[1] = by
+    out[2] = bz
+    act[0] = 1 if bb < 0 else 2
+    act[1] = ba
+    act[2] = bb
+    return np.sqrt(bx * bx + by * by + bz * bz)
+
+
+@njit(cache=True)
+def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
+           pre, dstar):
+    """Nonsequential steric redeposition until every sphere is supported.
+
+    Parameters
+    ----------
+    pos : (N, 3) float64, R
+        Centres, x and y wrapped in [0, L); updated in place.
+    img : (N, 2) int32
+        Periodic image counters, updated when a sphere crosses a box edge.
+    L : float
+        Box side (R).
+    nc : int
+        Cell columns per side (cell side L / nc >= 2 + 5 step (1 + noise)).
+    step : float
+        Step s (R): a mobile sphere moves by s v* per sweep (v* the constrained
+        steepest descent, |v*| <= 1), shortened to its first new contact.
+    noise : float
+        Relative amplitude of the random perturbation of the move (0 =
+        deterministic); perturbed moves that violate a contact or go up fall
+        back to s v*.
+    seed, tap : int
+        Counters of the random numbers.
+    max_sweeps : int
+        Sweep cap.
+    mobile : (N,) uint8
+        1 for spheres to update; in/out.
+    frozen : (N,) uint8
+        1 for spheres held fixed for the rest of the call (inhibited); in/out.
+    pre : (N, 3) float64, R
+        Unwrapped centres before the tap (for the inhibition test).
+    dstar : (N,) float64, R
+        Largest accepted net downward displacement of each sphere (inf: no
+        inhibition).  A move that would take a sphere's net displacement since
+        ``pre`` beyond ``dstar`` while its net dz < 0 is refused and the sphere
+        is frozen.
+
+    Returns
+    -------
+    sweeps : int
+        Sweeps used.
+    capped : bool
+        True if ``max_sweeps`` was reached with spheres still moving.
+    n_inhibited : int
+        Spheres frozen by the inhibition test.
+    n_undone : int
+        Moves undone because the re-projection could not remove an overlap.
+    """
+    n = pos.shape[0]
+    cs = L / nc
+    smax = step * (1.0 + noise)
+    rcut = 2.0 + 2.5 * smax + 1e-9
+    rcut2 = rcut * rcut
+    ctol2 = (2.0 * (1.0 + CONTACT_TOL)) ** 2
+    otol2 = (2.0 * (1.0 - OVERLAP_TOL)) ** 2
+    maxc = 96
+    cand = np.empty(maxc, np.int64)
+    nrm = np.empty((maxc, 3))
+    v = np.empty(3)
+    act = np.empty(3, np.int64)
+    cidx = np.empty(maxc, np.int64)
+    zmax_cells = 1 << 40
+    n_inhibited = 0
+    n_undone = 0
+    sweeps = 0
+    capped = False
+    while True:
+        if sweeps >= max_sweeps:
+            any_mobile = False
+            for i in range(n):
+                if mobile[i] and not frozen[i]:
+                    any_mobile = True
+                    break
+            capped = any_mobile
+            break
+        start, items, cell_of, nz = build_cells(pos, L, nc, cs, zmax_cells)
+        sweeps += 1
+        nmoved = 0
+        for q0 in range(n):
+            i = items[q0]
+            if mobile[i] == 0 or frozen[i] != 0:
+                continue
+            xi = pos[i, 0]
+            yi = pos[i, 1]
+            zi = pos[i, 2]
+            if zi <= 1.0 + 1e-12:
+                mobile[i] = 0  # on the floor: supported (no friction, gravity has no tangential part)
+                continue
+            m = _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc)
+            nct = 0
+            for q in range(m):
+                k = cand[q]
+                dx = _wrap_d(xi - pos[k, 0], L)
+                dy = _wrap_d(yi - pos[k, 1], L)
+                dz = zi - pos[k, 2]
+                r2 = dx * dx + dy * dy + dz * dz
+                if r2 < ctol2:
+                    r = np.sqrt(r2)
+                    nrm[nct, 0] = dx / r
+                    nrm[nct, 1] = dy / r
+                    nrm[nct, 2] = dz / r
+                    cidx[nct] = k
+                    nct += 1
+            vn = descent_direction(nrm, nct, v, act)
+            if vn < V_TOL:
+                mobile[i] = 0
+                continue
+            # every moving sphere advances by s along v*/|v*| (constant speed)
+            ux = step * v[0] / vn
+            uy = step * v[1] / vn
+            uz = step * v[2] / vn
+            if act[0] == 2:
+                # rolling in a groove: stop exactly at the lowest point of its circle
+                ga = act[1]
+                gb = act[2]
+                ax_ = -2.0 * nrm[ga, 0]
+                ay_ = -2.0 * nrm[ga, 1]
+                az_ = -2.0 * nrm[ga, 2]
+                tx = 2.0 * (nrm[ga, 0] - nrm[gb, 0])
+                ty = 2.0 * (nrm[ga, 1] - nrm[gb, 1])
+                tz = 2.0 * (nrm[ga, 2] - nrm[gb, 2])
+                tn = np.sqrt(tx * tx + ty * ty + tz * tz)
+                tx /= tn
+                ty /= tn
+                tz /= tn
+                # centre of the circle relative to sphere i: A + ((0 - A) . t) t, A = ax_
+                pr = -(ax_ * tx + ay_ * ty + az_ * tz)
+                cx = ax_ + pr * tx
+                cy = ay_ + pr * ty
+                cz = az_ + pr * tz
+                rho = np.sqrt(cx * cx + cy * cy + cz * cz)
+                wx = tz * tx
+                wy = tz * ty
+                wz = -1.0 + tz * tz
+                wn = np.sqrt(wx * wx + wy * wy + wz * wz)
+                if wn > 1e-6:
+                    px = cx + rho * wx / wn
+                    py = cy + rho * wy / wn
+                    pz = cz + rho * wz / wn
+                    chord = np.sqrt(px * px + py * py + pz * pz)
+                    if chord <= step:
+                        ux = px
+                        uy = py
+                        uz = pz
+            uu = ux * ux + uy * uy + uz * uz
+            if uu < MOVE_TOL * MOVE_TOL:
+                mobile[i] = 0  # at the bottom of its groove
+                continue
+            # shorten to the first new contact (straight segment, analytic)
+            tmin = 1.0
+            if uz < 0.0:
+                tf = (zi - 1.0) / (-uz)
+                if tf < tmin:
+                    tmin = tf
+            for q in range(m):
+                k = cand[q]
+                dx = _wrap_d(xi - pos[k, 0], L)
+                dy = _wrap_d(yi - pos[k, 1], L)
+                dz = zi - pos[k, 2]
+                b = dx * ux + dy * uy + dz * uz
+                if b >= 0.0:
+                    continue
+                c = dx * dx + dy * dy + dz * dz - 4.0
+                if c <= 4.0 * 2.0 * CONTACT_TOL + 1e-300:
+                    continue  # a contact: rolling along it, handled by the projection
+                disc = b * b - uu * c
+                if disc < 0.0:
+                    continue
+                t = (-b - np.sqrt(disc)) / uu
+                if t < 0.0:
+                    t = 0.0
+                if t < tmin:
+                    tmin = t
+            ka = -1
+            kb = -1
+            if act[0] >= 1:
+                ka = cidx[act[1]]
+            if act[0] == 2:
+                kb = cidx[act[2]]
+            bad = True
+            scale = 1.0
+            nx = xi
+            ny = yi
+            nzp = zi
+            for _attempt in range(4):
+                nx = xi + scale * tmin * ux
+                ny = yi + scale * tmin * uy
+                nzp = zi + scale * tmin * uz
+                # back onto the active contacts exactly (rolling follows the arc, not the tangent)
+                if kb >= 0:
+                    ex = _wrap_d(pos[kb, 0] - pos[ka, 0], L)
+                    ey = _wrap_d(pos[kb, 1] - pos[ka, 1], L)
+                    ez = pos[kb, 2] - pos[ka, 2]
+                    en = np.sqrt(ex * ex + ey * ey + ez * ez)
+                    ex /= en
+                    ey /= en
+                    ez /= en
+                    hx = _wrap_d(nx - pos[ka, 0], L) - 0.5 * en * ex
+                    hy = _wrap_d(ny - pos[ka, 1], L) - 0.5 * en * ey
+                    hz = nzp - pos[ka, 2] - 0.5 * en * ez
+                    pr = hx * ex + hy * ey + hz * ez
+                    hx -= pr * ex
+                    hy -= pr * ey
+                    hz -= pr * ez
+                    hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+                    rho = np.sqrt(max(4.0 - 0.25 * en * en, 0.0))
+                    if hn > 0.0:
+                        f = rho / hn - 1.0
+                        nx += f * hx
+                        ny += f * hy
+                        nzp += f * hz
+                elif ka >= 0:
+                    dx = _wrap_d(nx - pos[ka, 0], L)
+                    dy = _wrap_d(ny - pos[ka, 1], L)
+                    dz = nzp - pos[ka, 2]
+                    r = np.sqrt(dx * dx + dy * dy + dz * dz)
+                    f = 2.0 / r - 1.0
+                    nx += f * dx
+                    ny += f * dy
+                    nzp += f * dz
+                # and out of any other overlap
+                for _ in range(3):
+                    worst = 0.0
+                    for q in range(m):
+                        k = cand[q]
+                        dx = _wrap_d(nx - pos[k, 0], L)
+                        dy = _wrap_d(ny - pos[k, 1], L)
+                        dz = nzp - pos[k, 2]
+                        r2 = dx * dx + dy * dy + dz * dz
+                        if r2 < 4.0:
+                            r = np.sqrt(r2)
+                            f = 2.0 / r - 1.0
+                            nx += f * dx
+                            ny += f * dy
+                            nzp += f * dz
+                            if 2.0 - r > worst:
+                                worst = 2.0 - r
+                    if nzp < 1.0:
+                        nzp = 1.0
+                    if worst < 1e-15:
+                        break
+                bad = False
+                for q in range(m):
+                    k = cand[q]
+                    dx = _wrap_d(nx - pos[k, 0], L)
+                    dy = _wrap_d(ny - pos[k, 1], L)
+                    dz = nzp - pos[k, 2]
+                    if dx * dx + dy * dy + dz * dz < otol2:
+                        bad = True
+                        break
+                if not bad:
+                    break
+                scale *= 0.5
+            if bad:
+                n_undone += 1
+                mobile[i] = 0
+                continue
+            mx = nx - xi
+            my = ny - yi
+            mz = nzp - zi
+            if mx * mx + my * my + mz * mz < MOVE_TOL * MOVE_TOL:
+                mobile[i] = 0  # blocked: wait until a neighbour moves
+                continue
+            if dstar[i] < np.inf:
+                ex = nx + L * img[i, 0] - pre[i, 0]
+                ey = ny + L * img[i, 1] - pre[i, 1]
+                ez = nzp - pre[i, 2]
+                if ez < 0.0 and ex * ex + ey * ey + ez * ez > dstar[i] * dstar[i]:
+                    frozen[i] = 1
+                    mobile[i] = 0
+                    n_inhibited += 1
+                    continue
+            if nx >= L:
+                nx -= L
+                img[i, 0] += 1
+            elif nx < 0.0:
+                nx += L
+                img[i, 0] -= 1
+            if nx >= L:  # -tiny + L rounds to L
+                nx = 0.0
+            if ny >= L:
+                ny -= L
+                img[i, 1] += 1
+            elif ny < 0.0:
+                ny += L
+                img[i, 1] -= 1
+            if ny >= L:
+                ny = 0.0
+            pos[i, 0] = nx
+            pos[i, 1] = ny
+            pos[i, 2] = nzp
+            nmoved += 1
+            for q in range(m):
+                k = cand[q]
+                if frozen[k] == 0:
+                    mobile[k] = 1
+        if nmoved == 0:
+            break
+    return sweeps, capped, n_inhibited, n_undone
+
+
+@njit(cache=True)
+def min_gap(pos, L, nc):
+    """Smallest surface gap |r_ij| - 2 over all pairs within reach, and min z - 1 (R)."""
+    n = pos.shape[0]
+    cs = L / nc
+    start, items, cell_of, nz = build_cells(pos, L, nc, cs, 1 << 40)
+    cand = np.empty(128, np.int64)
+    best2 = np.inf
+    zmin = np.inf
+    r2cut = cs * cs
+    for i in range(n):
+        if pos[i, 2] < zmin:
+            zmin = pos[i, 2]
+        m = _gather(i, pos, L, nc, nz, start, items, cell_of, r2cut, cand, 128)
+        for q in range(m):
+            k = cand[q]
+            dx = _wrap_d(pos[i, 0] - pos[k, 0], L)
+            dy = _wrap_d(pos[i, 1] - pos[k, 1], L)
+            dz = pos[i, 2] - pos[k, 2]
+            r2 = dx * dx + dy * dy + dz * dz
+            if r2 < best2:
+                best2 = r2
+    return np.sqrt(best2) - 2.0, zmin - 1.0
+
+
+@njit(cache=True)
+def unsupported(pos, L, nc):
+    """Number of spheres whose constrained descent v* is not zero (not floor, not held)."""
+    n = pos.shape[0]
+    cs = L / nc
+    start, items, cell_of, nz = build_cells(pos, L, nc, cs, 1 << 40)
+    cand = np.empty(96, np.int64)
+    nrm = np.empty((96, 3))
+    v = np.empty(3)
+    act = np.empty(3, np.int64)
+    ctol2 = (2.0 * (1.0 + CONTACT_TOL)) ** 2
+    count = 0
+    for i in range(n):
+        if pos[i, 2] <= 1.0 + 1e-12:
+            continue
+        m = _gather(i, pos, L, nc, nz, start, items, cell_of, ctol2, cand, 96)
+        for q in range(m):
+            k = cand[q]
+            dx = _wrap_d(pos[i, 0] - pos[k, 0], L)
+            dy = _wrap_d(pos[i, 1] - pos[k, 1], L)
+            dz = pos[i, 2] - pos[k, 2]
+            r = np.sqrt(dx * dx + dy * dy + dz * dz)
+            nrm[q, 0] = dx / r
+            nrm[q, 1] = dy / r
+            nrm[q, 2] = dz / r
+        if descent_direction(nrm, m, v, act) >= V_TOL:
+            count += 1
+    return count
+
+
+@njit(cache=True)
+def random_gas(n, L, height, seed):
+    """Random sequential addition of n non-overlapping spheres in [0, L)^2 x [1, 1 + height].
+
+    Returns (pos, ok): ok is False if some sphere found no place in 10^5 tries.
+    """
+    pos = np.empty((n, 3))
+    gs = 2.0
+    ng = max(int(L / gs), 1)
+    gsx = L / ng
+    nzg = int((height + 2.0) / gs) + 1
+    head = -np.ones(ng * ng * nzg, np.int64)
+    nxt = -np.ones(n, np.int64)
+    for i in range(n):
+        placed = False
+        for t in range(100000):
+            x = L * uniform(seed, 1, i, t, 0)
+            y = L * uniform(seed, 1, i, t, 1)
+            z = 1.0 + height * uniform(seed, 1, i, t, 2)
+            if x >= L:
+                x = 0.0
+            if y >= L:
+                y = 0.0
+            ix = min(int(x / gsx), ng - 1)
+            iy = min(int(y / gsx), ng - 1)
+            iz = min(int(z / gs), nzg - 1)
+            ok = True
+            for ddz in range(-1, 2):
+                jz = iz + ddz
+                if jz < 0 or jz >= nzg:
+                    continue
+                for ddy in range(-1, 2):
+                    jy = (iy + ddy) % ng
+                    for ddx in range(-1, 2):
+                        jx = (ix + ddx) % ng
+                        k = head[(jz * ng + jy) * ng + jx]
+                        while k >= 0:
+                            dx = _wrap_d(x - pos[k, 0], L)
+                            dy = _wrap_d(y - pos[k, 1], L)
+                            dz = z - pos[k, 2]
+                            if dx * dx + dy * dy + dz * dz < 4.0 * (1.0 + 1e-6):
+                                ok = False
+                                break
+                            k = nxt[k]
+                        if not ok:
+                            break
+                    if not ok:
+                        break
+                if not ok:
+                    break
+            if ok:
+                pos[i, 0] = x
+                pos[i, 1] = y
+                pos[i, 2] = z
+                c = (iz * ng + iy) * ng + ix
+                nxt[i] = head[c]
+                head[c] = i
+                placed = True
+                break
+        if not placed:
+            return pos, False
+    return pos, True

@@ -1,0 +1,473 @@
+"""Numba kernels of the confocal renderer (plain arrays in, arrays filled in place).
+
+Nothing here validates its input: :mod:`simulation.render` does that.  Lengths
+are micrometres throughout; voxel ``(k, j, i)`` has its centre at
+``origin + (k dz, j dy, i dx)``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+__all__ = [
+    "disc_rect_area",
+    "voxel_integral",
+    "bead_coverage",
+    "wall_coverage",
+    "shade_and_blur_x",
+    "blur_y",
+    "blur_z",
+    "detect",
+    "poisson_sample",
+]
+
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+_S30 = np.uint64(30)
+_S27 = np.uint64(27)
+_S31 = np.uint64(31)
+_S11 = np.uint64(11)
+_INV53 = 1.0 / 9007199254740992.0  # 2**-53
+
+
+# ----------------------------------------------------------------------------- geometry
+@njit(cache=True, inline="always")
+def _corner(x, y, r):
+    """Signed area of the disc (centre 0, radius r) within [0, x] x [0, y]."""
+    s = 1.0
+    if x < 0.0:
+        x = -x
+        s = -s
+    if y < 0.0:
+        y = -y
+        s = -s
+    return s * _corner_abs(x, y, r * r, r)
+
+
+@njit(cache=True, inline="always")
+def _corner_abs(u, v, r2, r):
+    """Area of the disc (centre 0, radius r) within [0, u] x [0, v], u, v >= 0."""
+    if u > r:
+        u = r
+    if v > r:
+        v = r
+    if u * u + v * v <= r2:
+        return u * v
+    t = math.sqrt(max(r2 - v * v, 0.0))  # where the circle meets y = v; t < u here
+    w = math.sqrt(max(r2 - u * u, 0.0))
+    # int_t^u sqrt(r^2 - s^2) ds, asin(u/r) - asin(t/r) folded into one atan2
+    ang = math.atan2(u * v - w * t, w * v + u * t)
+    return 0.5 * (t * v + u * w + r2 * ang)
+
+
+@njit(cache=True, inline="always")
+def disc_rect_area(a0, a1, b0, b1, r):
+    """Exact area of the disc of radius ``r`` at the origin inside [a0, a1] x [b0, b1]."""
+    if r <= 0.0:
+        return 0.0
+    na = 0.0 if a0 <= 0.0 <= a1 else min(a0 * a0, a1 * a1)
+    nb = 0.0 if b0 <= 0.0 <= b1 else min(b0 * b0, b1 * b1)
+    r2 = r * r
+    if na + nb >= r2:
+        return 0.0
+    fa = max(a0 * a0, a1 * a1)
+    fb = max(b0 * b0, b1 * b1)
+    if fa + fb <= r2:
+        return (a1 - a0) * (b1 - b0)
+    return (_corner(a1, b1, r) - _corner(a0, b1, r)
+            - _corner(a1, b0, r) + _corner(a0, b0, r))
+
+
+@njit(cache=True)
+def voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk):
+    """Volume of the sphere (centre 0, radius R) inside [x0, x1] x [y0, y1] x [za, zb].
+
+    The cross-section area A(z) (disc of radius sqrt(R^2 - z^2) inside the
+    rectangle) is exact; along z the interval is split wherever the circle
+    becomes tangent to an edge of the rectangle or passes one of its
+    corners (the only places where A(z) is not smooth) and each piece is
+    integrated with the Gauss-Legendre rule.  ``brk`` is scratch (>= 18).
+    """
+    R2 = R * R
+    brk[0] = za
+    nb = 1
+    for c in range(8):
+        if c == 0:
+            rb2 = x0 * x0 if y0 <= 0.0 <= y1 else -1.0
+        elif c == 1:
+            rb2 = x1 * x1 if y0 <= 0.0 <= y1 else -1.0
+        elif c == 2:
+            rb2 = y0 * y0 if x0 <= 0.0 <= x1 else -1.0
+        elif c == 3:
+            rb2 = y1 * y1 if x0 <= 0.0 <= x1 else -1.0
+        elif c == 4:
+            rb2 = x0 * x0 + y0 * y0
+        elif c == 5:
+            rb2 = x1 * x1 + y0 * y0
+        elif c == 6:
+            rb2 = x0 * x0 + y1 * y1
+        else:
+            rb2 = x1 * x1 + y1 * y1
+        if rb2 <= 0.0 or rb2 >= R2:
+            continue
+        h = math.sqrt(R2 - rb2)
+        for sgn in range(2):
+            zz = h if sgn == 0 else -h
+            if za < zz < zb:
+                b = nb - 1
+                while b >= 1 and brk[b] > zz:
+                    brk[b + 1] = brk[b]
+                    b -= 1
+                brk[b + 1] = zz
+                nb += 1
+    brk[nb] = zb
+    nq = gl_nodes.shape[0]
+    acc = 0.0
+    for s in range(nb):
+        lo = brk[s]
+        hi = brk[s + 1]
+        if hi <= lo:
+            continue
+        half = 0.5 * (hi - lo)
+        mid = 0.5 * (hi + lo)
+        part = 0.0
+        for q in range(nq):
+            z = mid + half * gl_nodes[q]
+            part += gl_weights[q] * disc_rect_area(x0, x1, y0, y1, math.sqrt(max(R2 - z * z, 0.0)))
+        acc += half * part
+    return acc
+
+
+@njit(cache=True, parallel=True)
+def bead_coverage(P, centres, radii, slab_start, slab_beads, origin, spacing,
+                  gl_nodes, gl_weights, cue_level, cue_fraction):
+    """Add the exact fraction of every voxel covered by the beads to ``P``.
+
+    Parameters
+    ----------
+    P : float32 array (Z, Y, X)
+        Accumulator, filled in place (coverage of overlapping beads adds up,
+        then everything is clipped to [0, 1]).
+    centres : float64 array (N, 3)
+        Bead centres (z, y, x), micrometres, image frame.
+    radii : float64 array (N,)
+        Bead radii, micrometres.
+    slab_start, slab_beads : int64 arrays
+        CSR list: the beads touching slice k are
+        ``slab_beads[slab_start[k]:slab_start[k + 1]]``.
+    origin, spacing : float64 arrays (3,)
+        Centre of voxel (0, 0, 0) and voxel size (dz, dy, dx), micrometres.
+    gl_nodes, gl_weights : float64 arrays (Q,)
+        Gauss-Legendre rule on [-1, 1] used along z between break points.
+    cue_level, cue_fraction : float
+        Lower-layer cue: a bead whose centre is below the slice's mid-plane has
+        its darkness reduced by ``cue_level`` inside ``cue_fraction`` of its
+        apparent radius there (0 switches it off).
+
+    Notes
+    -----
+    The volume of a sphere inside a voxel is the z-integral of the exact
+    disc-rectangle area, split at its break points (:func:`voxel_integral`).
+    Voxels wholly inside a bead are set without any integral; voxels wholly
+    outside are skipped.
+    """
+    nz, ny, nx = P.shape
+    oz, oy, ox = origin[0], origin[1], origin[2]
+    dz, dy, dx = spacing[0], spacing[1], spacing[2]
+    inv_vol = 1.0 / (dx * dy * dz)
+    inv_area = 1.0 / (dx * dy)
+    for k in prange(nz):
+        brk = np.empty(18)
+        z0 = oz + (k - 0.5) * dz
+        z1 = z0 + dz
+        zmid = oz + k * dz
+        for m in range(slab_start[k], slab_start[k + 1]):
+            b = slab_beads[m]
+            zc = centres[b, 0]
+            yc = centres[b, 1]
+            xc = centres[b, 2]
+            R = radii[b]
+            R2 = R * R
+            za = max(z0, zc - R) - zc
+            zb = min(z1, zc + R) - zc
+            if zb <= za:
+                continue
+            dzf2 = max((z0 - zc) ** 2, (z1 - zc) ** 2)
+            dzn2 = 0.0 if z0 <= zc <= z1 else min((z0 - zc) ** 2, (z1 - zc) ** 2)
+            j_lo = max(0, int(math.ceil((yc - R - oy) / dy - 0.5)))
+            j_hi = min(ny - 1, int(math.floor((yc + R - oy) / dy + 0.5)))
+            for j in range(j_lo, j_hi + 1):
+                y0 = oy + (j - 0.5) * dy - yc
+                y1 = y0 + dy
+                dyf2 = max(y0 * y0, y1 * y1)
+                dyn2 = 0.0 if y0 <= 0.0 <= y1 else min(y0 * y0, y1 * y1)
+                near2 = dzn2 + dyn2
+                if near2 >= R2:
+                    continue
+                xr = math.sqrt(R2 - near2)
+                far2 = dzf2 + dyf2
+                xin = math.sqrt(R2 - far2) if far2 < R2 else -1.0
+                i_lo = max(0, int(math.ceil((xc - xr - ox) / dx - 0.5)))
+                i_hi = min(nx - 1, int(math.floor((xc + xr - ox) / dx + 0.5)))
+                for i in range(i_lo, i_hi + 1):
+                    x0 = ox + (i - 0.5) * dx - xc
+                    x1 = x0 + dx
+                    if max(-x0, x1) <= xin:
+                        P[k, j, i] += 1.0
+                        continue
+                    vol = voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk)
+                    P[k, j, i] += vol * inv_vol
+        if cue_level != 0.0:
+            for m in range(slab_start[k], slab_start[k + 1]):
+                b = slab_beads[m]
+                zc = centres[b, 0]
+                R = radii[b]
+                h = zmid - zc
+                if h <= 0.0 or h >= R:
+                    continue  # centre above the mid-plane (stays black) or plane misses it
+                ri = cue_fraction * math.sqrt(R * R - h * h)
+                yc = centres[b, 1]
+                xc = centres[b, 2]
+                j_lo = max(0, int(math.ceil((yc - ri - oy) / dy - 0.5)))
+                j_hi = min(ny - 1, int(math.floor((yc + ri - oy) / dy + 0.5)))
+                i_lo = max(0, int(math.ceil((xc - ri - ox) / dx - 0.5)))
+                i_hi = min(nx - 1, int(math.floor((xc + ri - ox) / dx + 0.5)))
+                for j in range(j_lo, j_hi + 1):
+                    y0 = oy + (j - 0.5) * dy - yc
+                    for i in range(i_lo, i_hi + 1):
+                        x0 = ox + (i - 0.5) * dx - xc
+                        a = disc_rect_area(x0, x0 + dx, y0, y0 + dy, ri) * inv_area
+                        if a > 0.0:
+                            P[k, j, i] -= cue_level * a
+        for j in range(ny):
+            for i in range(nx):
+                v = P[k, j, i]
+                if v > 1.0:
+                    P[k, j, i] = 1.0
+                elif v < 0.0:
+                    P[k, j, i] = 0.0
+
+@njit(cache=True, parallel=True)
+def wall_coverage(G, origin_yx, spacing_yx, axis_yx, radius):
+    """Fraction of each pixel outside a vertical cylinder (the container glass).
+
+    Parameters
+    ----------
+    G : float32 array (Y, X)
+        Filled in place with 1 - (area of the pixel inside the disc) / (pixel area).
+    origin_yx, spacing_yx, axis_yx : float64 arrays (2,)
+        Pixel (0, 0) centre, pixel size and cylinder axis (y, x), micrometres.
+    radius : float
+        Inner radius of the container, micrometres.
+    """
+    ny, nx = G.shape
+    dy, dx = spacing_yx[0], spacing_yx[1]
+    inv = 1.0 / (dx * dy)
+    for j in prange(ny):
+        y0 = origin_yx[0] + (j - 0.5) * dy - axis_yx[0]
+        for i in range(nx):
+            x0 = origin_yx[1] + (i - 0.5) * dx - axis_yx[1]
+            G[j, i] = 1.0 - disc_rect_area(x0, x0 + dx, y0, y0 + dy, radius) * inv
+
+
+# ----------------------------------------------------------------------------- shading + PSF
+@njit(cache=True, inline="always")
+def _reflect(t, n):
+    """Index t folded into [0, n) with half-sample symmetric ('reflect') edges."""
+    period = 2 * n
+    t = t % period
+    if t < 0:
+        t += period
+    if t >= n:
+        t = period - 1 - t
+    return t
+
+
+@njit(cache=True, parallel=True)
+def shade_and_blur_x(P, G, illum_z, lat_y, lat_x, lat_amp, bead_level, kern):
+    """Turn coverage into fluorescence and blur it along x, in place.
+
+    ``P[k, j, i] <- sum_t kern[t] * S[k, j, reflect(i + t - r)]`` with
+    ``S = Iz[k] (1 + A ly[j] lx[i]) (1 - (1 - C) min(1, P + G[j, i]))``:
+    the fluid is bright, beads (level C) and the glass outside the container
+    are dark.  ``kern`` (odd length 2r + 1, sums to one) of length 1 means
+    no blur.
+    """
+    nz, ny, nx = P.shape
+    nk = kern.shape[0]
+    r = nk // 2
+    for k in prange(nz):
+        row = np.empty(nx + 2 * r, dtype=np.float32)
+        iz = illum_z[k]
+        for j in range(ny):
+            lj = lat_amp * lat_y[j]
+            for i in range(nx):
+                d = P[k, j, i] + G[j, i]
+                if d > 1.0:
+                    d = 1.0
+                row[i + r] = iz * (1.0 + lj * lat_x[i]) * (1.0 - (1.0 - bead_level) * d)
+            if r == 0:
+                for i in range(nx):
+                    P[k, j, i] = row[i]
+                continue
+            for t in range(r):
+                row[t] = row[_reflect(t - r, nx) + r]
+                row[nx + r + t] = row[_reflect(nx + t, nx) + r]
+            for i in range(nx):
+                acc = np.float32(0.0)
+                for t in range(nk):
+                    acc += kern[t] * row[i + t]
+                P[k, j, i] = acc
+
+
+@njit(cache=True, parallel=True)
+def blur_y(A, kern):
+    """Convolve along y in place with reflect edges (kern of odd length, normalised)."""
+    nz, ny, nx = A.shape
+    nk = kern.shape[0]
+    r = nk // 2
+    for k in prange(nz):
+        buf = np.empty((ny, nx), dtype=np.float32)
+        for j in range(ny):
+            for i in range(nx):
+                buf[j, i] = 0.0
+            for t in range(nk):
+                jj = _reflect(j + t - r, ny)
+                w = kern[t]
+                for i in range(nx):
+                    buf[j, i] += w * A[k, jj, i]
+        for j in range(ny):
+            for i in range(nx):
+                A[k, j, i] = buf[j, i]
+
+
+@njit(cache=True, parallel=True)
+def blur_z(A, kern):
+    """Convolve along z in place with reflect edges (kern of odd length, normalised)."""
+    nz, ny, nx = A.shape
+    nk = kern.shape[0]
+    r = nk // 2
+    for j in prange(ny):
+        buf = np.empty((nz, nx), dtype=np.float32)
+        for k in range(nz):
+            for i in range(nx):
+                buf[k, i] = 0.0
+            for t in range(nk):
+                kk = _reflect(k + t - r, nz)
+                w = kern[t]
+                for i in range(nx):
+                    buf[k, i] += w * A[kk, j, i]
+        for k in range(nz):
+            for i in range(nx):
+                A[k, j, i] = buf[k, i]
+
+
+# ----------------------------------------------------------------------------- detector
+@njit(cache=True, inline="always")
+def _mix(z):
+    """splitmix64 finaliser: a bijective hash of a uint64."""
+    z = (z ^ (z >> _S30)) * _M1
+    z = (z ^ (z >> _S27)) * _M2
+    return z ^ (z >> _S31)
+
+
+@njit(cache=True, inline="always")
+def _uniform(state):
+    """Next (state, u) of a splitmix64 stream; u in the open interval (0, 1)."""
+    state = state + _GOLDEN
+    u = (np.float64(_mix(state) >> _S11) + 0.5) * _INV53
+    return state, u
+
+
+@njit(cache=True)
+def poisson_sample(lam, state):
+    """One Poisson deviate of mean ``lam`` from the stream ``state``.
+
+    Returns ``(k, state)``.  Multiplication (inversion) method below 10,
+    Hoermann's PTRS transformed rejection above (the algorithm numpy uses).
+    """
+    if lam <= 0.0:
+        return 0.0, state
+    if lam < 10.0:
+        enlam = math.exp(-lam)
+        x = 0.0
+        prod = 1.0
+        while True:
+            state, u = _uniform(state)
+            prod *= u
+            if prod > enlam:
+                x += 1.0
+            else:
+                return x, state
+    slam = math.sqrt(lam)
+    b = 0.931 + 2.53 * slam
+    a = -0.059 + 0.02483 * b
+    vr = 0.9277 - 3.6224 / (b - 2.0)
+    while True:
+        state, u = _uniform(state)
+        state, v = _uniform(state)
+        u -= 0.5
+        us = 0.5 - abs(u)
+        kk = math.floor((2.0 * a / us + b) * u + lam + 0.43)
+        if us >= 0.07 and v <= vr:
+            return kk, state
+        if kk < 0.0 or (us < 0.013 and v > us):
+            continue
+        invalpha = 1.1239 + 1.1328 / (b - 3.4)
+        if (math.log(v) + math.log(invalpha) - math.log(a / (us * us) + b)
+                <= -lam + kk * math.log(lam) - math.lgamma(kk + 1.0)):
+            return kk, state
+
+
+@njit(cache=True, parallel=True)
+def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding):
+    """Detector: photons, shot noise, read noise, gain, offset, rounding, saturation.
+
+    Parameters
+    ----------
+    M : float32 array (Z, Y, X)
+        Blurred fluorescence in fluid units (1 = unattenuated fluid).
+    out : array (Z, Y, X)
+        Output (uint8, uint16 or float32), filled in place with
+        ``clip(round(offset + gain (Poisson(photons (M + background)) + read_noise N)), 0, vmax)``.
+    key : uint64
+        Stream key of this image (from the seed and the image index).  Voxel n
+        draws from its own stream ``mix(key ^ n * golden)``, so the result does
+        not depend on the number of threads.
+    photons : float
+        Mean photons detected from one fluid voxel at unit illumination.
+    background : float
+        Uniform background, fluid units, added after the blur.
+    gain, read_noise, offset, vmax : float
+        ADU per photo-electron, read noise (electrons rms), offset (ADU),
+        saturation (ADU).
+    noise, rounding : bool
+        Draw shot and read noise; round to integers.
+    """
+    nz, ny, nx = M.shape
+    for k in prange(nz):
+        for j in range(ny):
+            base = np.uint64((k * ny + j) * nx)
+            for i in range(nx):
+                lam = photons * (M[k, j, i] + background)
+                if noise:
+                    state = _mix(key ^ ((base + np.uint64(i)) * _GOLDEN))
+                    n, state = poisson_sample(lam, state)
+                    if read_noise > 0.0:
+                        state, u1 = _uniform(state)
+                        state, u2 = _uniform(state)
+                        n += read_noise * math.sqrt(-2.0 * math.log(u1)) * math.cos(6.283185307179586 * u2)
+                else:
+                    n = lam
+                v = offset + gain * n
+                if rounding:
+                    v = math.floor(v + 0.5)
+                if v < 0.0:
+                    v = 0.0
+                elif v > vmax:
+                    v = vmax
+                out[k, j, i] = v
