@@ -1,0 +1,80 @@
+"""3D least-squares refinement on the blurred-sphere model: exact recovery, calibrated errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracking._kernels import ball_profile
+from tracking.refine import model_image, refine_stack
+
+VOX = (24.0, 12.0, 12.0)
+PSF = (24.0, 12.0)
+R = 300.0
+
+
+def _cluster(rng, jitter=3.0):
+    """Four touching beads in a row plus one on top: every bead has a neighbour in its fit region."""
+    c = np.array([[500, 500, 500], [500, 500, 1100.2], [500, 1019.8, 800.1], [500, 1019.6, 1400.4],
+                  [1090, 760, 800.0]], float)
+    return c + rng.normal(0, jitter, c.shape)
+
+
+def _image(c, radii, shape, origin, a=100.0, b=200.0, noise=0.0, rng=None):
+    P = model_image(shape, c, radii, voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF)
+    f = np.clip(1 - P, 0, 1)
+    img = a + b * f
+    if noise:
+        img = img + rng.normal(0, 1, img.shape) * np.sqrt(4.0 + noise * f)
+    return img
+
+
+@pytest.mark.parametrize("R_,s", [(300.0, 12.0), (300.0, 0.5), (10.0, 2.0)])
+def test_ball_profile_is_the_blurred_ball(R_, s):
+    """m(r) against a direct numerical 3D convolution of a ball with a Gaussian (radial integral)."""
+    from scipy.integrate import quad
+
+    for r in np.linspace(max(0.5, R_ - 4 * s), R_ + 4 * s, 7):
+        # P(|X - c| < R) for X ~ N(0, s^2 I3) centred at distance r: non-central chi distribution
+        def dens(rho):
+            return rho / (r * s * np.sqrt(2 * np.pi)) * (np.exp(-(rho - r) ** 2 / (2 * s * s)) - np.exp(-(rho + r) ** 2 / (2 * s * s)))
+
+        want = quad(dens, 0, R_, limit=200)[0]
+        m, dm = ball_profile(r, R_, s)
+        assert m == pytest.approx(want, abs=1e-9)
+        h = 1e-4 * s
+        num = (ball_profile(r + h, R_, s)[0] - ball_profile(r - h, R_, s)[0]) / (2 * h)
+        assert dm == pytest.approx(num, rel=1e-5, abs=1e-9)
+
+
+def test_noiseless_model_image_is_recovered_exactly():
+    rng = np.random.default_rng(0)
+    c = _cluster(rng)
+    radii = np.array([300.0, 298.0, 301.0, 299.5, 300.5])
+    shape, origin = (70, 130, 170), (0.0, 0.0, 0.0)
+    img = _image(c, radii, shape, origin)
+    seed = c + rng.normal(0, 20, c.shape)
+    res = refine_stack(img, seed, np.full(5, 290.0), voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_sweeps=4)
+    np.testing.assert_allclose(res.centres, c, atol=2e-3)  # micrometres
+    np.testing.assert_allclose(res.radii, radii, atol=2e-3)
+    np.testing.assert_allclose(res.levels[:, 0], 100.0, atol=1e-3)
+    np.testing.assert_allclose(res.levels[:, 1], 200.0, atol=1e-3)
+
+
+def test_noisy_fits_are_unbiased_and_their_sigmas_calibrated():
+    """Over repeated noise draws, error / sigma has unit spread and no bias (heteroscedastic noise)."""
+    rng = np.random.default_rng(1)
+    c = _cluster(rng)
+    radii = np.full(5, R)
+    shape, origin = (70, 130, 170), (0.0, 0.0, 0.0)
+    errs, sigs = [], []
+    for _ in range(6):
+        img = _image(c, radii, shape, origin, noise=400.0, rng=rng)
+        res = refine_stack(img, c + rng.normal(0, 10, c.shape), np.full(5, 295.0), voxel_um=VOX, origin_um=origin,
+                           psf_sigma_um=PSF, n_sweeps=3)
+        errs.append(res.centres - c)
+        sigs.append(res.sigma[:, :3])
+    z = np.concatenate(errs) / np.concatenate(sigs)
+    assert np.all(np.concatenate(sigs) < 0.2)            # micrometres: ~0.0003 D at this SNR
+    assert 0.7 < z.std() < 1.35                            # calibrated
+    assert abs(z.mean()) < 3 * z.std() / np.sqrt(z.size)   # unbiased

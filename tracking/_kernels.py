@@ -1,0 +1,267 @@
+"""Numba kernels of the tracker: the blurred-sphere image model and its least-squares fit.
+
+Plain-array signatures only; :mod:`tracking.refine` validates input and owns the types.
+
+Image model (physical micrometres, image frame)::
+
+    I(v) = a + (b0 + bz tz + by ty + bx tx) (1 - sum_j m(|v - c_j|; R_j, sigma_n))
+
+with t = (v - c_ref) / R_ref, the fluid level's linear change across the bead
+(depth attenuation, bleaching, lateral illumination).  Voxels are weighted by
+1 / (v0 + v1 f), f the model's fluid fraction (Poisson plus read noise).
+
+``m`` is the dark fraction of a ball of radius R convolved with an isotropic
+Gaussian of width sigma, evaluated with the width sigma_n the anisotropic PSF has
+along the local surface normal (sigma_n^2 = s_xy^2 (1 - n_z^2) + s_z^2 n_z^2)::
+
+    m(r) = 1/2 [erf((R - r)/(sqrt2 s)) + erf((R + r)/(sqrt2 s))]
+           - s / (r sqrt(2 pi)) [exp(-(R - r)^2 / 2s^2) - exp(-(R + r)^2 / 2s^2)]
+
+exact for an isotropic blur (the second term is the curvature correction,
+an edge shift of about s^2 / R).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+_SQRT2 = math.sqrt(2.0)
+_SQRT2PI = math.sqrt(2.0 * math.pi)
+_INVSQRTPI = 1.0 / math.sqrt(math.pi)
+NPAR = 9  # cz, cy, cx, R, a, b0, bz, by, bx
+
+
+@njit(cache=True, fastmath=False)
+def ball_profile(r, R, s):
+    """Dark fraction m(r) of a blurred ball and dm/dr (r, R, s in the same unit)."""
+    if s <= 0.0:
+        return (1.0 if r < R else 0.0), 0.0
+    d = r - R
+    if d > 6.0 * s:
+        return 0.0, 0.0
+    if d < -6.0 * s:
+        return 1.0, 0.0
+    q = _SQRT2 * s
+    a = (R - r) / q
+    b = (R + r) / q
+    ea = math.exp(-a * a)
+    eb = math.exp(-b * b)
+    rr = r if r > 1e-9 * R else 1e-9 * R
+    h = ea - eb
+    m = 0.5 * (math.erf(a) + math.erf(b)) - s / (rr * _SQRT2PI) * h
+    dh = (2.0 * a * ea + 2.0 * b * eb) / q
+    dm = (-ea + eb) * _INVSQRTPI / q - s / _SQRT2PI * (dh / rr - h / (rr * rr))
+    return m, dm
+
+
+@njit(cache=True)
+def _sigma_n(dz, r, sxy, sz):
+    if r <= 0.0:
+        return sxy
+    nz2 = (dz / r) ** 2
+    return math.sqrt(sxy * sxy * (1.0 - nz2) + sz * sz * nz2)
+
+
+@njit(cache=True)
+def _dark(z, y, x, j, centres, radii, sxy, sz):
+    dzv = z - centres[j, 0]
+    r = math.sqrt(dzv * dzv + (y - centres[j, 1]) ** 2 + (x - centres[j, 2]) ** 2)
+    m, dm = ball_profile(r, radii[j], _sigma_n(dzv, r, sxy, sz))
+    return m
+
+
+@njit(cache=True)
+def _solve_damped(A, g, lam):
+    n = A.shape[0]
+    M = A.copy()
+    for k in range(n):
+        M[k, k] += lam * (A[k, k] + 1e-12)
+    return np.linalg.solve(M, g)
+
+
+@njit(cache=True)
+def _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+             fit_radius, v0, v1, p_out, cov_out, stats_out):
+    """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4)."""
+    nz, ny, nx = image.shape
+    oz, oy, ox = origin[0], origin[1], origin[2]
+    dz, dy, dx = voxel[0], voxel[1], voxel[2]
+    p = np.empty(NPAR)
+    p[0] = centres[k, 0]
+    p[1] = centres[k, 1]
+    p[2] = centres[k, 2]
+    p[3] = radii[k]
+    for u in range(5):
+        p[4 + u] = ab[k, u]
+    R0 = radii[k]
+    zref = p[0]
+    yref = p[1]
+    xref = p[2]
+    lam = 1e-3
+    JtJ = np.zeros((NPAR, NPAR))
+    Jtr = np.zeros(NPAR)
+    grad = np.zeros(NPAR)
+    cost = 0.0
+    nvox = 0
+    k0 = 0
+    k1 = 0
+    j0 = 0
+    j1 = 0
+    i0 = 0
+    i1 = 0
+    it = 0
+    converged = False
+    while True:
+        # ROI around the current centre
+        rroi = p[3] + roi_pad
+        k0 = max(0, int(math.floor((p[0] - rroi - oz) / dz)))
+        k1 = min(nz, int(math.ceil((p[0] + rroi - oz) / dz)) + 1)
+        j0 = max(0, int(math.floor((p[1] - rroi - oy) / dy)))
+        j1 = min(ny, int(math.ceil((p[1] + rroi - oy) / dy)) + 1)
+        i0 = max(0, int(math.floor((p[2] - rroi - ox) / dx)))
+        i1 = min(nx, int(math.ceil((p[2] + rroi - ox) / dx)) + 1)
+        JtJ[:, :] = 0.0
+        Jtr[:] = 0.0
+        cost = 0.0
+        nvox = 0
+        r2max = rroi * rroi
+        for kk in range(k0, k1):
+            z = oz + kk * dz
+            dzv = z - p[0]
+            tz = (z - zref) / R0
+            for jj in range(j0, j1):
+                y = oy + jj * dy
+                dyv = y - p[1]
+                ty = (y - yref) / R0
+                for ii in range(i0, i1):
+                    x = ox + ii * dx
+                    dxv = x - p[2]
+                    tx = (x - xref) / R0
+                    r2 = dzv * dzv + dyv * dyv + dxv * dxv
+                    if r2 > r2max:
+                        continue
+                    r = math.sqrt(r2)
+                    m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz))
+                    pn = 0.0
+                    for q in range(nb_ptr[k], nb_ptr[k + 1]):
+                        pn += _dark(z, y, x, nb_idx[q], centres, radii, sxy, sz)
+                    fluid = 1.0 - m - pn
+                    bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
+                    model = p[4] + bz * fluid
+                    res = image[kk, jj, ii] - model
+                    fw = fluid if fluid > 0.0 else 0.0
+                    wgt = 1.0 / (v0 + v1 * (fw if fw < 1.0 else 1.0))
+                    cost += wgt * res * res
+                    nvox += 1
+                    # Jacobian of the model
+                    if r > 1e-12:
+                        ginv = -bz * dm / r
+                        grad[0] = ginv * (-dzv)
+                        grad[1] = ginv * (-dyv)
+                        grad[2] = ginv * (-dxv)
+                    else:
+                        grad[0] = 0.0
+                        grad[1] = 0.0
+                        grad[2] = 0.0
+                    grad[3] = bz * dm if fit_radius else 0.0
+                    grad[4] = 1.0
+                    grad[5] = fluid
+                    grad[6] = fluid * tz
+                    grad[7] = fluid * ty
+                    grad[8] = fluid * tx
+                    for u in range(NPAR):
+                        gw = grad[u] * wgt
+                        Jtr[u] += gw * res
+                        for w in range(u, NPAR):
+                            JtJ[u, w] += gw * grad[w]
+        for u in range(NPAR):
+            for w in range(u):
+                JtJ[u, w] = JtJ[w, u]
+        if not fit_radius:
+            JtJ[3, 3] = 1.0
+            Jtr[3] = 0.0
+        if it >= n_iter or converged or nvox < 4 * NPAR:
+            break
+        step = _solve_damped(JtJ, Jtr, lam)
+        # keep steps physical: at most a quarter radius per iteration
+        smax = 0.0
+        for u in range(4):
+            if abs(step[u]) > smax:
+                smax = abs(step[u])
+        if smax > 0.25 * R0:
+            for u in range(NPAR):
+                step[u] *= 0.25 * R0 / smax
+        for u in range(NPAR):
+            p[u] += step[u]
+        if p[3] < 0.3 * R0:
+            p[3] = 0.3 * R0
+        if smax < 1e-4 * voxel[2]:
+            converged = True  # one more pass refreshes J and the cost at the final point
+        it += 1
+    for u in range(NPAR):
+        p_out[u] = p[u]
+    # covariance: residual variance times (J^T J)^-1
+    dof = nvox - (NPAR if fit_radius else NPAR - 1)
+    s2 = cost / dof if dof > 0 else np.inf
+    if nvox >= 4 * NPAR:
+        inv = np.linalg.inv(JtJ)
+        for u in range(NPAR):
+            for w in range(NPAR):
+                cov_out[u, w] = inv[u, w] * s2
+        if not fit_radius:
+            cov_out[3, 3] = 0.0
+    else:
+        for u in range(NPAR):
+            for w in range(NPAR):
+                cov_out[u, w] = np.inf if u == w else 0.0
+    stats_out[0] = cost
+    stats_out[1] = nvox
+    stats_out[2] = s2
+    stats_out[3] = (k1 - k0) * (j1 - j0) * (i1 - i0)
+
+
+@njit(cache=True, parallel=True)
+def fit_beads(image, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+              fit_radius, v0, v1, p_out, cov_out, stats_out):
+    """Jacobi sweep: fit every active bead with all others frozen at their input values.
+
+    Each bead reads only the input arrays and writes only its own output row, so
+    the result does not depend on the number of threads.
+    """
+    n = centres.shape[0]
+    for k in prange(n):
+        if active[k]:
+            _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+                     fit_radius, v0, v1, p_out[k], cov_out[k], stats_out[k])
+        else:
+            p_out[k, 0] = centres[k, 0]
+            p_out[k, 1] = centres[k, 1]
+            p_out[k, 2] = centres[k, 2]
+            p_out[k, 3] = radii[k]
+            for u in range(5):
+                p_out[k, 4 + u] = ab[k, u]
+
+
+@njit(cache=True, parallel=True)
+def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
+    """Dark fraction sum_j m_j on the grid (for residual maps and tests); out (Z, Y, X) float64."""
+    nz, ny, nx = shape[0], shape[1], shape[2]
+    n = centres.shape[0]
+    for kk in prange(nz):
+        z = origin[0] + kk * voxel[0]
+        for j in range(n):
+            if abs(z - centres[j, 0]) > radii[j] + pad:
+                continue
+            rr = radii[j] + pad
+            j0 = max(0, int(math.floor((centres[j, 1] - rr - origin[1]) / voxel[1])))
+            j1 = min(ny, int(math.ceil((centres[j, 1] + rr - origin[1]) / voxel[1])) + 1)
+            i0 = max(0, int(math.floor((centres[j, 2] - rr - origin[2]) / voxel[2])))
+            i1 = min(nx, int(math.ceil((centres[j, 2] + rr - origin[2]) / voxel[2])) + 1)
+            for jj in range(j0, j1):
+                y = origin[1] + jj * voxel[1]
+                for ii in range(i0, i1):
+                    x = origin[2] + ii * voxel[2]
+                    out[kk, jj, ii] += _dark(z, y, x, j, centres, radii, sxy, sz)
