@@ -244,7 +244,7 @@ def descent_direction(nrm, m, out, act):
 
 @njit(cache=True)
 def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
-           pre, dstar):
+           pre, dstar, wake_all=False):
     """Nonsequential steric redeposition until every sphere is supported.
 
     Parameters
@@ -279,6 +279,14 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
         inhibition).  A move that would take a sphere's net displacement since
         ``pre`` beyond ``dstar`` while its net dz < 0 is refused and the sphere
         is frozen.
+
+    wake_all : bool
+        Wake every sphere within reach of a sphere that moved, instead of only
+        its contacts (slower; the same result unless a sphere is stuck).
+
+    The call ends after a sweep in which nobody moved *and* every sphere was
+    checked (if the last sweep skipped stable spheres, one more full sweep
+    follows), so no sphere is left unsupported.
 
     Returns
     -------
@@ -319,6 +327,11 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             capped = any_mobile
             break
         start, items, cell_of, nz = build_cells(pos, L, nc, cs, zmax_cells)
+        full = True
+        for i in range(n):
+            if mobile[i] == 0 and frozen[i] == 0:
+                full = False
+                break
         sweeps += 1
         nmoved = 0
         for q0 in range(n):
@@ -387,6 +400,30 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                         ux = px
                         uy = py
                         uz = pz
+            if noise > 0.0:
+                # Mehta-Barker-like random move: s v*/|v*| plus a vector uniform in the ball of
+                # radius noise * s; refused (deterministic move kept) if it goes up or into a contact
+                u1 = uniform(seed, 2, tap, sweeps, 3 * i)
+                u2 = uniform(seed, 2, tap, sweeps, 3 * i + 1)
+                u3 = uniform(seed, 2, tap, sweeps, 3 * i + 2)
+                cth = 2.0 * u1 - 1.0
+                sth = np.sqrt(max(0.0, 1.0 - cth * cth))
+                ph = 2.0 * np.pi * u2
+                rr = noise * step * u3 ** (1.0 / 3.0)
+                px = ux + rr * sth * np.cos(ph)
+                py = uy + rr * sth * np.sin(ph)
+                pz = uz + rr * cth
+                ok = pz < 0.0
+                if ok:
+                    for q in range(nct):
+                        if nrm[q, 0] * px + nrm[q, 1] * py + nrm[q, 2] * pz < 0.0:
+                            ok = False
+                            break
+                if ok:
+                    ux = px
+                    uy = py
+                    uz = pz
+                    act[0] = 0  # a random move may leave its contacts: no pull back onto them
             uu = ux * ux + uy * uy + uz * uz
             if uu < MOVE_TOL * MOVE_TOL:
                 mobile[i] = 0  # at the bottom of its groove
@@ -535,12 +572,24 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             pos[i, 1] = ny
             pos[i, 2] = nzp
             nmoved += 1
-            for q in range(m):
-                k = cand[q]
-                if frozen[k] == 0:
-                    mobile[k] = 1
+            if wake_all:
+                for q in range(m):
+                    k = cand[q]
+                    if frozen[k] == 0:
+                        mobile[k] = 1
+            else:
+                # only a sphere that touched i can have lost its support (new contacts only
+                # add constraints); the final full sweep catches anything else
+                for q in range(nct):
+                    k = cidx[q]
+                    if frozen[k] == 0:
+                        mobile[k] = 1
         if nmoved == 0:
-            break
+            if full:
+                break
+            for i in range(n):
+                if frozen[i] == 0:
+                    mobile[i] = 1
     return sweeps, capped, n_inhibited, n_undone
 
 

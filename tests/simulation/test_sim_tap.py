@@ -124,8 +124,11 @@ def test_noise_changes_the_outcome_and_seed_reproduces_it():
     a = _small(noise=0.5, seed=1)[1].pos
     b = _small(noise=0.5, seed=1)[1].pos
     c = _small(noise=0.5, seed=2)[1].pos
+    d = _small(noise=0.0, seed=1)[1].pos  # same cell grid (box 8: 3 columns either way)
+    e = _small(noise=0.6, seed=1)[1].pos
     np.testing.assert_array_equal(a, b)
     assert not np.array_equal(a, c)
+    assert not np.array_equal(a, d) and not np.array_equal(a, e)
 
 
 def test_inhibition_thresholds_follow_the_prl_probability():
