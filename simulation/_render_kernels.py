@@ -51,10 +51,15 @@ def _corner(x, y, r):
 @njit(cache=True, inline="always")
 def _corner_abs(u, v, r2, r):
     """Area of the disc (centre 0, radius r) within [0, u] x [0, v], u, v >= 0."""
-    if u > r:
-        u = r
-    if v > r:
-        v = r
+    if u >= r:
+        if v >= r:
+            return 0.25 * math.pi * r2  # quarter disc
+        # u clipped: int_0^{t} sqrt(r^2 - s^2) ds + t v with t = sqrt(r^2 - v^2)
+        t = math.sqrt(max(r2 - v * v, 0.0))
+        return 0.5 * (t * v + r2 * math.atan2(r * v, r * t))
+    if v >= r:
+        t = math.sqrt(max(r2 - u * u, 0.0))
+        return 0.5 * (t * u + r2 * math.atan2(r * u, r * t))
     if u * u + v * v <= r2:
         return u * v
     t = math.sqrt(max(r2 - v * v, 0.0))  # where the circle meets y = v; t < u here
@@ -95,6 +100,9 @@ def voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk):
     R2 = R * R
     brk[0] = za
     nb = 1
+    # r^2 = R^2 - z^2 spans [r2lo, r2hi] over the slab; only radii inside it break the slab
+    r2lo = R2 - max(za * za, zb * zb)
+    r2hi = R2 if za <= 0.0 <= zb else R2 - min(za * za, zb * zb)
     for c in range(8):
         if c == 0:
             rb2 = x0 * x0 if y0 <= 0.0 <= y1 else -1.0
@@ -112,7 +120,7 @@ def voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk):
             rb2 = x0 * x0 + y1 * y1
         else:
             rb2 = x1 * x1 + y1 * y1
-        if rb2 <= 0.0 or rb2 >= R2:
+        if rb2 <= r2lo or rb2 >= r2hi:
             continue
         h = math.sqrt(R2 - rb2)
         for sgn in range(2):
@@ -318,10 +326,11 @@ def shade_and_blur_x(P, G, illum_z, lat_y, lat_x, lat_amp, bead_level, kern):
                 row[t] = row[_reflect(t - r, nx) + r]
                 row[nx + r + t] = row[_reflect(nx + t, nx) + r]
             for i in range(nx):
-                acc = np.float32(0.0)
-                for t in range(nk):
-                    acc += kern[t] * row[i + t]
-                P[k, j, i] = acc
+                P[k, j, i] = 0.0
+            for t in range(nk):
+                w = kern[t]
+                for i in range(nx):
+                    P[k, j, i] += w * row[i + t]
 
 
 @njit(cache=True, parallel=True)
@@ -383,12 +392,13 @@ def _uniform(state):
     return state, u
 
 
-@njit(cache=True)
-def poisson_sample(lam, state):
+@njit(cache=True, inline="always")
+def poisson_sample(lam, state, logfact):
     """One Poisson deviate of mean ``lam`` from the stream ``state``.
 
     Returns ``(k, state)``.  Multiplication (inversion) method below 10,
-    Hoermann's PTRS transformed rejection above (the algorithm numpy uses).
+    Hoermann's PTRS transformed rejection above (the algorithm numpy uses),
+    with log k! from the table ``logfact`` where it reaches.
     """
     if lam <= 0.0:
         return 0.0, state
@@ -414,17 +424,31 @@ def poisson_sample(lam, state):
         us = 0.5 - abs(u)
         kk = math.floor((2.0 * a / us + b) * u + lam + 0.43)
         if us >= 0.07 and v <= vr:
-            return kk, state
-        if kk < 0.0 or (us < 0.013 and v > us):
+            return float(kk), state
+        if kk < 0 or (us < 0.013 and v > us):
             continue
         invalpha = 1.1239 + 1.1328 / (b - 3.4)
-        if (math.log(v) + math.log(invalpha) - math.log(a / (us * us) + b)
-                <= -lam + kk * math.log(lam) - math.lgamma(kk + 1.0)):
-            return kk, state
+        lf = logfact[kk] if kk < logfact.shape[0] else math.lgamma(kk + 1.0)
+        if math.log(v * invalpha / (a / (us * us) + b)) <= -lam + kk * math.log(lam) - lf:
+            return float(kk), state
+
+
+@njit(cache=True, inline="always")
+def _normal_pair(state):
+    """Two independent standard normal deviates (Marsaglia's polar method)."""
+    while True:
+        state, u1 = _uniform(state)
+        state, u2 = _uniform(state)
+        x = 2.0 * u1 - 1.0
+        y = 2.0 * u2 - 1.0
+        s = x * x + y * y
+        if 0.0 < s < 1.0:
+            f = math.sqrt(-2.0 * math.log(s) / s)
+            return x * f, y * f, state
 
 
 @njit(cache=True, parallel=True)
-def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding):
+def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding, logfact):
     """Detector: photons, shot noise, read noise, gain, offset, rounding, saturation.
 
     Parameters
@@ -435,9 +459,10 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         Output (uint8, uint16 or float32), filled in place with
         ``clip(round(offset + gain (Poisson(photons (M + background)) + read_noise N)), 0, vmax)``.
     key : uint64
-        Stream key of this image (from the seed and the image index).  Voxel n
-        draws from its own stream ``mix(key ^ n * golden)``, so the result does
-        not depend on the number of threads.
+        Stream key of this image (from the seed and the tap).  Row (k, j)
+        draws from its own splitmix64 stream seeded with
+        ``mix(key ^ (k Y + j + 1) golden)``, so the result does not depend on
+        the number of threads.
     photons : float
         Mean photons detected from one fluid voxel at unit illumination.
     background : float
@@ -447,20 +472,28 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         saturation (ADU).
     noise, rounding : bool
         Draw shot and read noise; round to integers.
+    logfact : float64 array
+        ``log(k!)`` for k = 0, 1, ... (speeds up the Poisson rejection step).
     """
     nz, ny, nx = M.shape
     for k in prange(nz):
         for j in range(ny):
-            base = np.uint64((k * ny + j) * nx)
+            # one stream per row: reproducible whatever the number of threads
+            state = _mix(key ^ (np.uint64(k * ny + j + 1) * _GOLDEN))
+            spare = 0.0
+            have_spare = False
             for i in range(nx):
                 lam = photons * (M[k, j, i] + background)
                 if noise:
-                    state = _mix(key ^ ((base + np.uint64(i)) * _GOLDEN))
-                    n, state = poisson_sample(lam, state)
+                    n, state = poisson_sample(lam, state, logfact)
                     if read_noise > 0.0:
-                        state, u1 = _uniform(state)
-                        state, u2 = _uniform(state)
-                        n += read_noise * math.sqrt(-2.0 * math.log(u1)) * math.cos(6.283185307179586 * u2)
+                        if have_spare:
+                            g = spare
+                            have_spare = False
+                        else:
+                            g, spare, state = _normal_pair(state)
+                            have_spare = True
+                        n += read_noise * g
                 else:
                     n = lam
                 v = offset + gain * n

@@ -51,6 +51,8 @@ _PRESET_DIR = Path(__file__).with_name("render_presets")
 #: Names of the saved presets (``simulation/render_presets/NAME.json``).
 PRESETS = ("ideal", "realistic", "lowsnr", "section")
 _DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
+#: log(k!) for k < 4096, for the Poisson sampler.
+_LOGFACT = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, 4096, dtype=np.float64)))])
 
 
 # ============================================================================ parameters
@@ -445,7 +447,7 @@ def sphere_box_fraction(centres_zyx, radii, lo_zyx, hi_zyx, nodes: int = 48) -> 
     return out
 
 
-def _check_beads(centres, radii, params: RenderParams, where: str) -> None:
+def _check_beads(centres, radii, params: RenderParams, where: str, ids=None) -> None:
     if centres.size and not (np.isfinite(centres).all() and np.isfinite(radii).all()):
         bad = np.nonzero(~(np.isfinite(centres).all(axis=1) & np.isfinite(radii)))[0]
         raise ParameterError(f"{where}: {bad.size} bead(s) have NaN or infinite positions or radii "
@@ -465,6 +467,8 @@ def _check_beads(centres, radii, params: RenderParams, where: str) -> None:
         worst = int(np.argmax(ov))
         if ov[worst] > tol:
             a, b = pairs[worst]
+            if ids is not None:
+                a, b = ids[a], ids[b]
             raise ParameterError(
                 f"{where}: beads {int(a)} and {int(b)} overlap by {ov[worst] / params.diameter_um:.4f} D, more "
                 f"than overlap_tolerance_D = {params.overlap_tolerance_D}; fix the packing or raise the tolerance")
@@ -622,7 +626,7 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
     out = np.empty(P.shape, _DTYPES[params.dtype])
     K.detect(P, out, _stream_key(params.seed, tap), float(params.photons), float(params.background),
              float(params.gain), float(params.read_noise_e), float(params.offset_adu), params.vmax,
-             bool(params.noise), params.dtype != "float32")
+             bool(params.noise), params.dtype != "float32", _LOGFACT)
     return out[0] if params.section_z_um is not None else out
 
 
@@ -1086,7 +1090,7 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     placed = []
     for t in taps:
         ids, copy, c, r = _placed(source, t, params, window, axis)
-        _check_beads(c, r, params, f"tap {t}")
+        _check_beads(c, r, params, f"tap {t}", ids=ids)
         placed.append((ids, copy, c, r))
     truth = []
     prev = None

@@ -1,0 +1,147 @@
+"""PSF, illumination, detector noise and reproducibility of the renderer."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from conftest import random_packing
+
+from simulation import _render_kernels as K
+from simulation.render import _LOGFACT, RenderParams, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
+
+WIN = Window((0.0, 1800.0), (0.0, 1440.0), (0.0, 720.0))
+
+
+@pytest.fixture(scope="module")
+def beads():
+    xyz, r = random_packing(4, (1800.0, 1440.0, 720.0), seed=1)
+    return xyz[:, ::-1].copy(), r
+
+
+@pytest.mark.parametrize("sigma", [(12.0, 24.0), (30.0, 5.0), (7.0, 70.0)])
+def test_psf_conserves_total_intensity(beads, sigma):
+    c, r = beads
+    p = RenderParams.preset("ideal", lateral_amplitude=0.3, lateral_period_um=700.0,
+                            attenuation_length_um=2000.0, container_diameter_um=900.0,
+                            container_axis_yx_um=(720.0, 900.0))
+    sharp = render_image(c, r, p, WIN).astype(np.float64)
+    blurred = render_image(c, r, p.replace(psf_sigma_xy_um=sigma[0], psf_sigma_z_um=sigma[1]), WIN)
+    assert blurred.astype(np.float64).sum() == pytest.approx(sharp.sum(), rel=1e-4)
+    assert not np.allclose(blurred, sharp)
+
+
+def test_gaussian_kernel_is_normalised_with_right_width():
+    k = gaussian_kernel(3.0).astype(np.float64)
+    assert len(k) % 2 == 1 and k.sum() == pytest.approx(1.0, abs=1e-6)
+    x = np.arange(len(k)) - len(k) // 2
+    assert (k * x ** 2).sum() == pytest.approx(9.0 + 1.0 / 12.0, rel=1e-3)  # pixel integration adds 1/12
+    assert gaussian_kernel(0.0).tolist() == [1.0]
+
+
+def test_psf_from_optics_confocal_narrower_than_widefield():
+    sxy_c, sz_c = psf_sigmas_from_optics(0.5, 0.55, pinhole_au=0.2)
+    sxy_w, sz_w = psf_sigmas_from_optics(0.5, 0.55, pinhole_au=10)
+    assert sxy_w == pytest.approx(0.21 * 0.55 / 0.5)
+    assert sxy_c == pytest.approx(sxy_w / math.sqrt(2)) and sz_c < sz_w
+
+
+def test_attenuation_bleaching_and_lateral_modulation():
+    p = RenderParams.preset("ideal", attenuation_length_um=1000.0, bleach_per_image=0.1)
+    img = render_image(np.zeros((0, 3)), np.zeros(0), p, WIN, image_index=2)
+    z = 12.0 + 24.0 * np.arange(img.shape[0])
+    assert img[:, 5, 5] == pytest.approx(0.81 * np.exp(-z / 1000.0), rel=1e-6)
+    p = RenderParams.preset("ideal", lateral_amplitude=0.2, lateral_period_um=1440.0, lateral_phase=(0.0, 0.0))
+    img = render_image(np.zeros((0, 3)), np.zeros(0), p, WIN)
+    y = 6.0 + 12.0 * np.arange(img.shape[1])
+    x = 6.0 + 12.0 * np.arange(img.shape[2])
+    want = 1 + 0.2 * np.cos(2 * np.pi * y / 1440.0)[:, None] * np.cos(2 * np.pi * x / 1440.0)[None, :]
+    assert img[3] == pytest.approx(want.astype(np.float32), rel=1e-5)
+
+
+@pytest.mark.parametrize("photons, read, gain, offset", [(100.0, 3.0, 2.0, 100.0), (25.0, 2.0, 1.5, 50.0),
+                                                        (4.0, 1.0, 3.0, 20.0), (400.0, 0.0, 0.5, 10.0)])
+def test_uniform_fluid_mean_and_variance_match_noise_model(photons, read, gain, offset):
+    p = RenderParams.preset("realistic", container_diameter_um=None, attenuation_length_um=None,
+                            lateral_amplitude=0.0, photons=photons, read_noise_e=read, gain=gain,
+                            offset_adu=offset, background=0.05)
+    w = Window((0.0, 12.0 * 128), (0.0, 12.0 * 128), (0.0, 24.0 * 16))
+    img = render_image(np.zeros((0, 3)), np.zeros(0), p, w, tap=3).astype(np.float64)
+    lam = photons * 1.05
+    mean = offset + gain * lam
+    var = gain ** 2 * (lam + read ** 2) + 1.0 / 12.0  # + rounding to integers
+    assert img.mean() == pytest.approx(mean, rel=0.02)
+    assert img.var() == pytest.approx(var, rel=0.02)
+
+
+def test_poisson_sampler_pmf_small_and_large_mean():
+    from scipy import stats
+
+    for lam in (0.7, 6.0, 30.0, 250.0):
+        M = np.full((1, 200, 1000), lam, np.float32)
+        out = np.empty(M.shape, np.float32)
+        K.detect(M, out, np.uint64(11), 1.0, 0.0, 1.0, 0.0, 0.0, 1e30, True, True, _LOGFACT)
+        k = out.ravel().astype(np.int64)
+        lo, hi = int(stats.poisson.ppf(0.001, lam)), int(stats.poisson.ppf(0.999, lam))
+        obs = np.array([(k <= lo).sum()] + [(k == v).sum() for v in range(lo + 1, hi)] + [(k >= hi).sum()])
+        exp = np.array([stats.poisson.cdf(lo, lam)] + [stats.poisson.pmf(v, lam) for v in range(lo + 1, hi)]
+                       + [stats.poisson.sf(hi - 1, lam)]) * k.size
+        chi2 = ((obs - exp) ** 2 / exp).sum()
+        assert stats.chi2.sf(chi2, len(obs) - 1) > 1e-4
+
+
+def test_same_seed_same_bytes_other_seed_differs(beads):
+    c, r = beads
+    p = RenderParams.preset("realistic", container_diameter_um=None)
+    a = render_image(c, r, p, WIN, tap=7)
+    b = render_image(c, r, p, WIN, tap=7)
+    assert a.dtype == np.uint16 and a.tobytes() == b.tobytes()
+    assert render_image(c, r, p.replace(seed=1), WIN, tap=7).tobytes() != a.tobytes()
+    assert render_image(c, r, p, WIN, tap=8).tobytes() != a.tobytes()
+
+
+def test_same_bytes_whatever_the_thread_count(beads):
+    import numba
+
+    c, r = beads
+    p = RenderParams.preset("lowsnr", container_diameter_um=None)
+    a = render_image(c, r, p, WIN, tap=2)
+    old = numba.get_num_threads()
+    numba.set_num_threads(1)
+    try:
+        b = render_image(c, r, p, WIN, tap=2)
+    finally:
+        numba.set_num_threads(old)
+    assert a.tobytes() == b.tobytes()
+
+
+def test_saturation_and_8bit():
+    p = RenderParams.preset("realistic", container_diameter_um=None, dtype="uint8", photons=400.0, gain=1.0,
+                            offset_adu=0.0)
+    img = render_image(np.zeros((0, 3)), np.zeros(0), p, WIN)
+    assert img.dtype == np.uint8 and img.max() == 255
+    p = p.replace(dtype="uint16", saturation_adu=300.0)
+    assert render_image(np.zeros((0, 3)), np.zeros(0), p, WIN).max() == 300
+
+
+def test_section_cue_lower_bead_bright_centre_upper_black():
+    p = RenderParams.preset("section", noise=False, psf_sigma_xy_um=0.0, psf_sigma_z_um=0.0, dtype="float32",
+                            photons=1.0, gain=1.0, offset_adu=0.0, background=0.0, lateral_amplitude=0.0,
+                            container_diameter_um=None, section_z_um=550.0)
+    w = Window((0.0, 1500.0), (0.0, 900.0), (0.0, 1.0))
+    c = np.array([[300.0, 450.0, 400.0], [800.0, 450.0, 1100.0]])  # below, above the plane
+    img = render_image(c, [300.0, 300.0], p, w)
+    assert img.shape == (150, 250)
+    ra = math.sqrt(300.0 ** 2 - 250.0 ** 2)
+    yy, xx = np.mgrid[0:150, 0:250] * 6.0 + 3.0
+    rho_low = np.hypot(yy - 450.0, xx - 400.0)
+    rho_up = np.hypot(yy - 450.0, xx - 1100.0)
+    assert np.allclose(img[rho_low < 0.6 * ra - 6], 0.4, atol=1e-6)
+    ring = (rho_low > 0.6 * ra + 6) & (rho_low < ra - 6)
+    assert np.allclose(img[ring], 0.0, atol=1e-6)
+    assert np.allclose(img[rho_up < math.sqrt(300.0 ** 2 - 250.0 ** 2) - 6], 0.0, atol=1e-6)
+    assert np.allclose(img[(rho_low > ra + 6) & (rho_up > 300.0)], 1.0, atol=1e-6)
+    # with the preset's PSF the centre still shows 40 % of the fluid level
+    blurred = render_image(c, [300.0, 300.0], p.replace(psf_sigma_xy_um=6.0, psf_sigma_z_um=12.0), w)
+    assert blurred[75, 67] == pytest.approx(0.4, abs=0.01)
