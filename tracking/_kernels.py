@@ -40,9 +40,9 @@ def ball_profile(r, R, s):
     if s <= 0.0:
         return (1.0 if r < R else 0.0), 0.0
     d = r - R
-    if d > 6.0 * s:
+    if d > 5.0 * s:
         return 0.0, 0.0
-    if d < -6.0 * s:
+    if d < -5.0 * s:
         return 1.0, 0.0
     q = _SQRT2 * s
     a = (R - r) / q
@@ -83,9 +83,13 @@ def _solve_damped(A, g, lam):
 
 
 @njit(cache=True)
-def _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
              fit_radius, v0, v1, p_out, cov_out, stats_out):
-    """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4)."""
+    """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4).
+
+    ``pall`` is the model's total dark fraction of all beads at their input
+    parameters; the neighbours' part is ``pall`` minus bead k's own input term.
+    """
     nz, ny, nx = image.shape
     oz, oy, ox = origin[0], origin[1], origin[2]
     dz, dy, dx = voxel[0], voxel[1], voxel[2]
@@ -145,9 +149,7 @@ def _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, s
                         continue
                     r = math.sqrt(r2)
                     m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz))
-                    pn = 0.0
-                    for q in range(nb_ptr[k], nb_ptr[k + 1]):
-                        pn += _dark(z, y, x, nb_idx[q], centres, radii, sxy, sz)
+                    pn = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
                     fluid = 1.0 - m - pn
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid
@@ -224,7 +226,7 @@ def _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, s
 
 
 @njit(cache=True, parallel=True)
-def fit_beads(image, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+def fit_beads(image, pall, origin, voxel, centres, radii, ab, active, sxy, sz, roi_pad, n_iter,
               fit_radius, v0, v1, p_out, cov_out, stats_out):
     """Jacobi sweep: fit every active bead with all others frozen at their input values.
 
@@ -234,7 +236,7 @@ def fit_beads(image, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, 
     n = centres.shape[0]
     for k in prange(n):
         if active[k]:
-            _fit_one(image, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+            _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
                      fit_radius, v0, v1, p_out[k], cov_out[k], stats_out[k])
         else:
             p_out[k, 0] = centres[k, 0]
@@ -265,3 +267,63 @@ def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
                 for ii in range(i0, i1):
                     x = origin[2] + ii * voxel[2]
                     out[kk, jj, ii] += _dark(z, y, x, j, centres, radii, sxy, sz)
+
+
+@njit(cache=True, parallel=True)
+def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy, cx):
+    """Dark area and its centroid per bead and slice (stage 2: apparent radius r(z)).
+
+    A voxel belongs to the bead whose surface is nearest (power distance
+    |v - c|^2 - R^2, the tangent plane between touching beads); its darkness is
+    clip(1 - norm, 0, 1).  Blur conserves the integral, so ``area`` (µm^2) is
+    the section's dark area even where edges are blurred.  Outputs are (N, Z).
+    """
+    nz, ny, nx = norm.shape
+    n = seeds.shape[0]
+    for k in prange(n):
+        for kk in range(nz):
+            area[k, kk] = 0.0
+            cy[k, kk] = np.nan
+            cx[k, kk] = np.nan
+        rr = radii[k] + pad
+        j0 = max(0, int(math.floor((seeds[k, 1] - rr - origin[1]) / voxel[1])))
+        j1 = min(ny, int(math.ceil((seeds[k, 1] + rr - origin[1]) / voxel[1])) + 1)
+        i0 = max(0, int(math.floor((seeds[k, 2] - rr - origin[2]) / voxel[2])))
+        i1 = min(nx, int(math.ceil((seeds[k, 2] + rr - origin[2]) / voxel[2])) + 1)
+        k0 = max(0, int(math.floor((seeds[k, 0] - rr - origin[0]) / voxel[0])))
+        k1 = min(nz, int(math.ceil((seeds[k, 0] + rr - origin[0]) / voxel[0])) + 1)
+        for kk in range(k0, k1):
+            z = origin[0] + kk * voxel[0]
+            s = 0.0
+            sy = 0.0
+            sx = 0.0
+            for jj in range(j0, j1):
+                y = origin[1] + jj * voxel[1]
+                for ii in range(i0, i1):
+                    x = origin[2] + ii * voxel[2]
+                    d2 = (y - seeds[k, 1]) ** 2 + (x - seeds[k, 2]) ** 2
+                    if d2 > rr * rr:
+                        continue
+                    own = d2 + (z - seeds[k, 0]) ** 2 - radii[k] ** 2
+                    mine = True
+                    for q in range(nb_ptr[k], nb_ptr[k + 1]):
+                        j = nb_idx[q]
+                        other = ((z - seeds[j, 0]) ** 2 + (y - seeds[j, 1]) ** 2 + (x - seeds[j, 2]) ** 2
+                                 - radii[j] ** 2)
+                        if other < own:
+                            mine = False
+                            break
+                    if not mine:
+                        continue
+                    w = 1.0 - norm[kk, jj, ii]
+                    if w < 0.0:
+                        w = 0.0
+                    elif w > 1.0:
+                        w = 1.0
+                    s += w
+                    sy += w * y
+                    sx += w * x
+            area[k, kk] = s * voxel[1] * voxel[2]
+            if s > 0.0:
+                cy[k, kk] = sy / s
+                cx[k, kk] = sx / s

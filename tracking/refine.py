@@ -156,7 +156,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     origin = np.asarray(origin_um, np.float64)
     voxel = np.asarray(voxel_um, np.float64)
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
-    pad = 4.0 * max(sxy, sz) + 0.5 * float(max(voxel))
+    pad = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel))
     lv = _initial_levels(img, centres, radii, origin, voxel) if levels is None else np.array(levels, np.float64)
     act = np.ones(n, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     p = np.empty((n, K.NPAR))
@@ -164,8 +164,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     stats = np.zeros((n, 4))
     v0, v1 = 1.0, 0.0
     for sweep in range(max(1, n_sweeps)):
-        ptr, idx = neighbour_lists(centres, radii, pad)
-        K.fit_beads(img, origin, voxel, centres, radii, lv, act, ptr, idx, sxy, sz, pad, n_iter, fit_radius,
+        pall = np.zeros(img.shape, np.float64)
+        K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
+        K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, fit_radius,
                     v0, v1, p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])

@@ -1,0 +1,83 @@
+"""Stage 1 and 2: seeds from the dark mask, container and floor, height from apparent radius."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from tracking.detect import Container, find_container, find_floor, fluid_levels, normalise, seed_beads
+from tracking.height import fit_height, stack_heights
+from tracking.refine import effective_sigmas, model_image
+
+VOX = (24.0, 12.0, 12.0)
+PSF = (24.0, 12.0)
+R = 300.0
+
+
+def _lattice(rng):
+    pts = [[300 + k * 560, 320 + i * 610, 320 + j * 610 + (k % 2) * 300] for i in range(3) for j in range(3)
+           for k in range(2)]
+    return np.array(pts, float) + rng.normal(0, 4, (len(pts), 3))
+
+
+@pytest.mark.parametrize("z0,R_", [(40.0, 300.0), (-120.5, 250.0), (0.0, 300.0)])
+def test_fit_height_is_exact_on_sections_of_a_sphere(z0, R_):
+    z = np.linspace(z0 - 0.7 * R_, z0 + 0.7 * R_, 9)
+    got_z, got_R = fit_height(z, R_**2 - (z - z0) ** 2)
+    assert got_z == pytest.approx(z0, abs=1e-9) and got_R == pytest.approx(R_, rel=1e-12)
+
+
+def test_fit_height_equator_is_well_conditioned():
+    """Slices symmetric about the equator: the radius barely changes there, the height is still exact."""
+    z = np.array([-24.0, 0.0, 24.0]) + 500.0
+    got_z, got_R = fit_height(z, 300.0**2 - (z - 500.0) ** 2)
+    assert got_z == pytest.approx(500.0, abs=1e-8) and got_R == pytest.approx(300.0)
+    assert all(map(math.isnan, fit_height([1.0], [4.0])))
+
+
+def test_seeds_and_heights_on_a_model_stack():
+    rng = np.random.default_rng(3)
+    c = _lattice(rng)
+    shape = (62, 200, 210)
+    P = model_image(shape, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF)
+    img = 100 + 200 * (1 - P) * np.exp(-np.arange(shape[0])[:, None, None] * VOX[0] / 8000)  # attenuation
+    lv = fluid_levels(img)
+    f = normalise(img, lv)
+    assert abs(float(np.median(f[P < 1e-3])) - 1) < 0.05 and abs(float(np.median(f[P > 1 - 1e-3]))) < 0.02
+    seeds, peak = seed_beads(f, voxel_um=VOX, origin_um=(0, 0, 0), radius_um=R)
+    assert len(seeds) == len(c)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(c).query(seeds)
+    assert d.max() < 30.0  # a voxel or so
+    sxy, sz = effective_sigmas(PSF, VOX)
+    cen, rad, used = stack_heights(f, seeds, R, voxel_um=VOX, origin_um=(0, 0, 0), sigma_z_um=sz, pad_um=3 * sxy)
+    d2, idx = cKDTree(c).query(cen)
+    assert np.all(used >= 2)
+    assert np.abs(cen[:, 0] - c[idx, 0]).max() < 15.0   # height from r(z): better than a slice (24 um)
+    assert np.abs(rad - R).max() < 15.0
+
+
+def test_container_wall_is_found_and_absent_wall_skipped():
+    shape = (8, 120, 140)
+    yy, xx = np.mgrid[: shape[1], : shape[2]] * 12.0
+    inside = (yy - 700.0) ** 2 + (xx - 760.0) ** 2 < 650.0**2
+    rng = np.random.default_rng(0)
+    img = np.where(inside, 300.0, 100.0)[None].repeat(shape[0], 0) + rng.normal(0, 5, shape)
+    cont = find_container(img, voxel_um=VOX, origin_um=(0, 0, 0))
+    assert cont is not None
+    assert cont.axis_yx_um == pytest.approx((700.0, 760.0), abs=6.0)
+    assert cont.diameter_um == pytest.approx(1300.0, abs=12.0)
+    mask = cont.inside(shape[1:], (0, 0), (12.0, 12.0))
+    assert (mask == inside).mean() > 0.99
+    assert find_container(300.0 + rng.normal(0, 5, shape), voxel_um=VOX, origin_um=(0, 0, 0)) is None
+
+
+def test_floor_is_found_below_the_fluid():
+    norm = np.ones((20, 30, 30), np.float32)
+    norm[:5] = 0.02  # glass below the fluid
+    assert find_floor(norm, voxel_um=VOX, origin_um=(100.0, 0, 0)) == pytest.approx(100 + 24 * 4.5)
+    assert find_floor(np.ones((5, 4, 4)), voxel_um=VOX, origin_um=(0, 0, 0)) is None
+    assert isinstance(Container((0, 0), 10).to_dict(), dict)

@@ -1,0 +1,185 @@
+"""Find dark beads: normalise by the local fluid level, locate the container, seed bead centres.
+
+Stage 1 of the tracker.  The fluid glows and the beads are dark, so after
+dividing out the fluid level (which falls with depth and bleaches from tap to
+tap) a voxel's normalised value ``f`` is about 1 in the fluid and 0 inside a
+bead.  Seeds are the maxima of the Euclidean distance transform (in
+micrometres) of the dark mask ``f < 1/2``; a watershed from those maxima gives
+each bead its own voxels, and the dark area of each slice gives the bead's
+apparent radius r(z) (stage 2, :mod:`tracking.height`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage as ndi
+
+__all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads"]
+
+
+@dataclass
+class Levels:
+    """Per-slice dark and fluid levels of a stack (ADU), lowest slice first."""
+
+    dark: np.ndarray
+    fluid: np.ndarray
+
+
+def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0) -> Levels:
+    """Dark (bead) and fluid levels per slice from robust percentiles.
+
+    Parameters
+    ----------
+    image : ndarray (Z, Y, X) or (Y, X)
+    inside : ndarray of bool (Y, X), optional
+        Pixels inside the container (the dark glass outside is left out).
+    """
+    img = image[None] if image.ndim == 2 else image
+    sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
+    dark = np.array([np.percentile(sel(sl), dark_pct) for sl in img], np.float64)
+    fluid = np.array([np.percentile(sel(sl), fluid_pct) for sl in img], np.float64)
+    # the dark level is the same everywhere (detector offset, background); take its median
+    dark[:] = np.median(dark)
+    return Levels(dark, np.maximum(fluid, dark + 1e-6))
+
+
+def normalise(image, levels: Levels) -> np.ndarray:
+    """``(I - dark) / (fluid - dark)`` per slice, float32 (fluid ~ 1, beads ~ 0)."""
+    img = image[None] if image.ndim == 2 else image
+    out = (img.astype(np.float32) - levels.dark[:, None, None].astype(np.float32))
+    out /= (levels.fluid - levels.dark)[:, None, None].astype(np.float32)
+    return out[0] if image.ndim == 2 else out
+
+
+@dataclass
+class Container:
+    """A cylinder wall found in the image: axis (y, x) and inner diameter in micrometres."""
+
+    axis_yx_um: tuple[float, float]
+    diameter_um: float
+
+    def inside(self, shape_yx, origin_yx, voxel_yx, margin_um: float = 0.0) -> np.ndarray:
+        y = origin_yx[0] + voxel_yx[0] * np.arange(shape_yx[0])
+        x = origin_yx[1] + voxel_yx[1] * np.arange(shape_yx[1])
+        r2 = (y[:, None] - self.axis_yx_um[0]) ** 2 + (x[None, :] - self.axis_yx_um[1]) ** 2
+        return r2 < (0.5 * self.diameter_um - margin_um) ** 2
+
+    def to_dict(self) -> dict:
+        return {"kind": "cylinder", "diameter_um": self.diameter_um, "axis_yx_um": list(self.axis_yx_um)}
+
+
+def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 0.01) -> Container | None:
+    """Find the container wall: pixels dark in every slice, bounded by a circle.
+
+    The glass outside the container is dark at every height, while every
+    column inside it crosses fluid somewhere.  The boundary of the always-dark
+    region is fitted with a circle (algebraic least squares).
+
+    Returns
+    -------
+    Container or None
+        None when no wall is in the field of view (the step is then skipped).
+    """
+    img = image[None] if image.ndim == 2 else image
+    lv = fluid_levels(img)
+    f = normalise(img, lv)
+    brightest = f.max(axis=0) if img.shape[0] > 1 else f[0]
+    brightest = ndi.uniform_filter(brightest, size=5)
+    outside = brightest < 0.5
+    if img.shape[0] == 1:
+        # a single section: beads are dark too; only large dark regions touching the border count
+        outside = ndi.binary_opening(outside, iterations=max(3, min(outside.shape) // 20))
+    lab, n = ndi.label(outside)
+    if n == 0:
+        return None
+    border = np.unique(np.concatenate([lab[0], lab[-1], lab[:, 0], lab[:, -1]]))
+    keep = np.isin(lab, border[border > 0])
+    if keep.mean() < min_outside_fraction:
+        return None
+    edge = keep & ~ndi.binary_erosion(keep)
+    edge &= np.pad(np.ones((edge.shape[0] - 2, edge.shape[1] - 2), bool), 1, constant_values=False)  # not the frame
+    jj, ii = np.nonzero(edge)
+    if len(jj) < 10:
+        return None
+    y = origin_um[1] + voxel_um[1] * jj
+    x = origin_um[2] + voxel_um[2] * ii
+    A = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+    sol, *_ = np.linalg.lstsq(A, x**2 + y**2, rcond=None)
+    xc, yc, c = sol
+    r = math.sqrt(max(c + xc**2 + yc**2, 0.0))
+    # the edge pixels lie just outside the wall: move half a pixel in
+    r -= 0.5 * 0.5 * (voxel_um[1] + voxel_um[2])
+    return Container((float(yc), float(xc)), float(2 * r))
+
+
+def find_floor(norm, inside=None, *, voxel_um, origin_um, fluid_fraction: float = 0.05) -> float | None:
+    """Height (µm) of the container floor: top of the lowest slices that hold no fluid, or None."""
+    if norm.ndim != 3:
+        return None
+    sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
+    frac = np.array([(sel(sl) > 0.5).mean() for sl in norm])
+    k = 0
+    while k < len(frac) and frac[k] < fluid_fraction:
+        k += 1
+    if k == 0 or k == len(frac):
+        return None
+    return float(origin_um[0] + voxel_um[0] * (k - 0.5))
+
+
+def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_fraction: float = 0.35):
+    """Seed bead centres at the maxima of the distance transform of the dark mask.
+
+    Parameters
+    ----------
+    norm : ndarray (Z, Y, X) or (Y, X)
+        Normalised image (fluid ~ 1, beads ~ 0).
+    voxel_um, origin_um : tuple of 3 float
+        Grid geometry, micrometres (for sections the z entries are unused).
+    radius_um : float
+        Nominal bead radius R.
+    inside : ndarray of bool (Y, X), optional
+        Container interior; dark glass outside is not a bead.
+    min_fraction : float
+        Smallest distance-transform peak kept, in units of R.
+
+    Returns
+    -------
+    seeds : ndarray (N, 3) or (N, 2)
+        (z, y, x) (or (y, x)) of the distance maxima, micrometres.
+    peak : ndarray (N,)
+        Distance-transform value at each seed (about the apparent radius), micrometres.
+    """
+    two_d = norm.ndim == 2
+    vox = np.asarray(voxel_um, float)[-norm.ndim:]
+    org = np.asarray(origin_um, float)[-norm.ndim:]
+    dark = norm < 0.5
+    if inside is not None:
+        dark &= inside if two_d else inside[None]
+    edt = ndi.distance_transform_edt(dark, sampling=vox)
+    size = np.maximum(3, np.round(0.8 * radius_um / vox).astype(int) | 1)
+    maxf = ndi.maximum_filter(edt, size=tuple(size), mode="nearest")
+    peaks = (edt == maxf) & (edt > min_fraction * radius_um)
+    lab, n = ndi.label(peaks)
+    if n == 0:
+        return np.zeros((0, norm.ndim)), np.zeros(0)
+    idx = np.arange(1, n + 1)
+    com = np.array(ndi.center_of_mass(peaks, lab, idx)).reshape(-1, norm.ndim)
+    val = np.asarray(ndi.maximum(edt, lab, idx), float)
+    pos_um = com * vox + org
+    # one seed per bead: maxima closer than 0.8 R are plateaus of the same bead; keep the highest
+    from scipy.spatial import cKDTree
+
+    order = np.argsort(-val, kind="stable")
+    tree = cKDTree(pos_um)
+    taken = np.zeros(n, bool)
+    kept = []
+    for k in order:
+        if taken[k]:
+            continue
+        kept.append(k)
+        taken[tree.query_ball_point(pos_um[k], 0.8 * radius_um)] = True
+    kept = np.array(sorted(kept))
+    return pos_um[kept], val[kept]
