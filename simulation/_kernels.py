@@ -204,9 +204,12 @@ def descent_direction(nrm, m, out, act):
             tx = nrm[a, 1] * nrm[b, 2] - nrm[a, 2] * nrm[b, 1]
             ty = nrm[a, 2] * nrm[b, 0] - nrm[a, 0] * nrm[b, 2]
             tz = nrm[a, 0] * nrm[b, 1] - nrm[a, 1] * nrm[b, 0]
-            tn = np.sqrt(tx * tx + ty * ty + tz * tz)
-            if tn < 1e-9:
+            tn2 = tx * tx + ty * ty + tz * tz
+            if tn2 < 1e-18:
                 continue
+            if 1.0 - tz * tz / tn2 >= best:
+                continue
+            tn = np.sqrt(tn2)
             tx /= tn
             ty /= tn
             tz /= tn
