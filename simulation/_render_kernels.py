@@ -434,6 +434,43 @@ def poisson_sample(lam, state, logfact):
 
 
 @njit(cache=True, inline="always")
+def poisson_split(lam, state, logfact, cdf, off, length, guide, G):
+    """Poisson deviate as Poisson(m) + Poisson(lam - m), m = floor(lam).
+
+    The integer part is drawn by inversion from tabulated CDFs (``cdf`` from
+    ``off[m]``, ``length[m]`` entries, guide table of ``G`` entries per m);
+    the fractional part by inversion; the sum of independent Poisson
+    deviates is Poisson of the summed mean, so the result is exact.  Means
+    beyond the table fall back to :func:`poisson_sample`.
+    """
+    if lam <= 0.0:
+        return 0.0, state
+    m = int(lam)
+    if m >= off.shape[0]:
+        return poisson_sample(lam, state, logfact)
+    k = 0
+    if m > 0:
+        state, u = _uniform(state)
+        o = off[m]
+        k = guide[m * G + int(u * G)]
+        last = length[m] - 1
+        while k < last and cdf[o + k] < u:
+            k += 1
+    d = lam - m
+    if d > 0.0:
+        state, u = _uniform(state)
+        p = math.exp(-d)
+        F = p
+        j = 0
+        while u > F and j < 40:
+            j += 1
+            p *= d / j
+            F += p
+        k += j
+    return float(k), state
+
+
+@njit(cache=True, inline="always")
 def _normal_pair(state):
     """Two independent standard normal deviates (Marsaglia's polar method)."""
     while True:
@@ -448,7 +485,8 @@ def _normal_pair(state):
 
 
 @njit(cache=True, parallel=True)
-def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding, logfact):
+def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding, logfact,
+           cdf, off, length, guide, G):
     """Detector: photons, shot noise, read noise, gain, offset, rounding, saturation.
 
     Parameters
@@ -474,33 +512,38 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         Draw shot and read noise; round to integers.
     logfact : float64 array
         ``log(k!)`` for k = 0, 1, ... (speeds up the Poisson rejection step).
+    cdf, off, length, guide, G
+        Poisson CDF tables of the integer means (see :func:`poisson_split`).
     """
     nz, ny, nx = M.shape
     for k in prange(nz):
+        lam = np.empty(nx)
+        cnt = np.empty(nx)
         for j in range(ny):
-            # one stream per row: reproducible whatever the number of threads
-            state = _mix(key ^ (np.uint64(k * ny + j + 1) * _GOLDEN))
-            spare = 0.0
-            have_spare = False
+            mrow = M[k, j]
+            orow = out[k, j]
             for i in range(nx):
-                lam = photons * (M[k, j, i] + background)
-                if noise:
-                    n, state = poisson_sample(lam, state, logfact)
-                    if read_noise > 0.0:
-                        if have_spare:
-                            g = spare
-                            have_spare = False
-                        else:
-                            g, spare, state = _normal_pair(state)
-                            have_spare = True
-                        n += read_noise * g
-                else:
-                    n = lam
-                v = offset + gain * n
+                lam[i] = photons * (mrow[i] + background)
+            if noise:
+                # one stream per row: reproducible whatever the number of threads
+                state = _mix(key ^ (np.uint64(k * ny + j + 1) * _GOLDEN))
+                for i in range(nx):
+                    n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, G)
+                    cnt[i] = n
+                if read_noise > 0.0:
+                    for i in range(0, nx - 1, 2):
+                        g1, g2, state = _normal_pair(state)
+                        cnt[i] += read_noise * g1
+                        cnt[i + 1] += read_noise * g2
+                    if nx % 2 == 1:
+                        g1, g2, state = _normal_pair(state)
+                        cnt[nx - 1] += read_noise * g1
+            else:
+                for i in range(nx):
+                    cnt[i] = lam[i]
+            for i in range(nx):
+                v = offset + gain * cnt[i]
                 if rounding:
                     v = math.floor(v + 0.5)
-                if v < 0.0:
-                    v = 0.0
-                elif v > vmax:
-                    v = vmax
-                out[k, j, i] = v
+                v = min(max(v, 0.0), vmax)
+                orow[i] = v

@@ -20,6 +20,7 @@ Public entry points: :class:`RenderParams` (presets ``ideal``, ``realistic``,
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -53,6 +54,32 @@ PRESETS = ("ideal", "realistic", "lowsnr", "section")
 _DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
 #: log(k!) for k < 4096, for the Poisson sampler.
 _LOGFACT = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, 4096, dtype=np.float64)))])
+_GUIDE = 32
+
+
+def _poisson_tables(m_max: int):
+    """CDF tables of Poisson(m), m = 0 .. m_max - 1, with guide tables (see ``poisson_split``)."""
+    return _poisson_tables_cached(int(min(max(m_max, 1), 4096)))
+
+
+@functools.lru_cache(maxsize=8)
+def _poisson_tables_cached(m_max: int):
+    from scipy.special import gammaln
+
+    cdfs, off, length = [], np.zeros(m_max, np.int64), np.zeros(m_max, np.int64)
+    guide = np.zeros(m_max * _GUIDE, np.int64)
+    pos = 0
+    for m in range(m_max):
+        kmax = m + int(math.ceil(12.0 * math.sqrt(m))) + 12
+        k = np.arange(kmax + 1, dtype=np.float64)
+        logp = -m + k * math.log(m) - gammaln(k + 1) if m > 0 else np.where(k == 0, 0.0, -np.inf)
+        c = np.cumsum(np.exp(logp))
+        c[-1] = max(c[-1], 1.0)
+        cdfs.append(c)
+        off[m], length[m] = pos, len(c)
+        guide[m * _GUIDE:(m + 1) * _GUIDE] = np.searchsorted(c, np.arange(_GUIDE) / _GUIDE, side="left")
+        pos += len(c)
+    return np.concatenate(cdfs), off, length, guide
 
 
 # ============================================================================ parameters
@@ -69,7 +96,8 @@ class RenderParams:
     voxel_um : tuple of 3 float
         (dz, dy, dx) voxel size, micrometres.  For sections only dy, dx count.
     quadrature : int
-        Gauss-Legendre nodes along z per slab in the partial-volume integral.
+        Gauss-Legendre nodes per smooth piece of the z-integral of the exact
+        disc-rectangle area (see :func:`render_coverage` for the error bound).
     overlap_tolerance_D : float
         Largest overlap of two beads accepted, in D (r_i + r_j - d).
     max_voxels : int
@@ -136,7 +164,7 @@ class RenderParams:
     name: str = "custom"
     diameter_um: float = 600.0
     voxel_um: tuple = (24.0, 12.0, 12.0)
-    quadrature: int = 4
+    quadrature: int = 3
     overlap_tolerance_D: float = 0.02
     max_voxels: int = 1_000_000_000
     psf_sigma_xy_um: float = 0.0
@@ -553,7 +581,8 @@ def _stream_key(seed: int, tap: int) -> np.uint64:
 
 # ============================================================================ one image
 def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *, image_index: int = 0,
-                 tap: int = 0, container_axis_yx_um=None, check: bool = True) -> np.ndarray:
+                 tap: int = 0, container_axis_yx_um=None, check: bool = True,
+                 timings: dict | None = None) -> np.ndarray:
     """Render one stack (Z, Y, X) or, with ``params.section_z_um``, one section (Y, X).
 
     Parameters
@@ -577,14 +606,20 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
     check : bool
         Refuse NaN positions and overlapping beads (done once per tap by
         :func:`render_sequence`).
+    timings : dict, optional
+        Filled with the seconds spent in each stage (geometry, shade_psf, detector).
 
     Returns
     -------
     numpy.ndarray of ``params.dtype``
         (Z, Y, X) for stacks, (Y, X) for sections; values in ADU.
     """
+    import time
+
     from . import _render_kernels as K
 
+    clock = time.perf_counter
+    t0 = clock()
     centres = np.ascontiguousarray(np.asarray(centres_zyx, np.float64).reshape(-1, 3))
     radii = np.ascontiguousarray(np.asarray(radii_um, np.float64).reshape(-1))
     if len(radii) != len(centres):
@@ -605,6 +640,7 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         axis = params.container_axis_yx_um or container_axis_yx_um or window_centre_yx(window)
         K.wall_coverage(G, np.array(origin[1:], np.float64), np.array(spacing[1:], np.float64),
                         np.array(axis, np.float64), 0.5 * params.container_diameter_um)
+    t1 = clock()
     zc = origin[0] + spacing[0] * np.arange(nz)
     illum_z = np.full(nz, (1.0 - params.bleach_per_image) ** image_index)
     if params.attenuation_length_um is not None:
@@ -623,10 +659,15 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         K.blur_z(P, kz)
     if params.section_z_um is not None:
         P = P[nz // 2: nz // 2 + 1]
+    t2 = clock()
     out = np.empty(P.shape, _DTYPES[params.dtype])
+    tables = _poisson_tables(int(params.photons * (float(P.max(initial=0.0)) + params.background)) + 1
+                             if params.noise else 1)
     K.detect(P, out, _stream_key(params.seed, tap), float(params.photons), float(params.background),
              float(params.gain), float(params.read_noise_e), float(params.offset_adu), params.vmax,
-             bool(params.noise), params.dtype != "float32", _LOGFACT)
+             bool(params.noise), params.dtype != "float32", _LOGFACT, *tables, _GUIDE)
+    if timings is not None:
+        timings.update(geometry=t1 - t0, shade_psf=t2 - t1, detector=clock() - t2)
     return out[0] if params.section_z_um is not None else out
 
 

@@ -9,7 +9,7 @@ import pytest
 from conftest import random_packing
 
 from simulation import _render_kernels as K
-from simulation.render import _LOGFACT, RenderParams, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
+from simulation.render import _GUIDE, _LOGFACT, RenderParams, _poisson_tables, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
 
 WIN = Window((0.0, 1800.0), (0.0, 1440.0), (0.0, 720.0))
 
@@ -75,20 +75,22 @@ def test_uniform_fluid_mean_and_variance_match_noise_model(photons, read, gain, 
     assert img.var() == pytest.approx(var, rel=0.02)
 
 
-def test_poisson_sampler_pmf_small_and_large_mean():
+@pytest.mark.parametrize("tables", [300, 1], ids=["tables", "ptrs"])
+@pytest.mark.parametrize("lam", [0.7, 6.0, 30.4, 250.5])
+def test_poisson_sampler_pmf_small_and_large_mean(lam, tables):
     from scipy import stats
 
-    for lam in (0.7, 6.0, 30.0, 250.0):
-        M = np.full((1, 200, 1000), lam, np.float32)
-        out = np.empty(M.shape, np.float32)
-        K.detect(M, out, np.uint64(11), 1.0, 0.0, 1.0, 0.0, 0.0, 1e30, True, True, _LOGFACT)
-        k = out.ravel().astype(np.int64)
-        lo, hi = int(stats.poisson.ppf(0.001, lam)), int(stats.poisson.ppf(0.999, lam))
-        obs = np.array([(k <= lo).sum()] + [(k == v).sum() for v in range(lo + 1, hi)] + [(k >= hi).sum()])
-        exp = np.array([stats.poisson.cdf(lo, lam)] + [stats.poisson.pmf(v, lam) for v in range(lo + 1, hi)]
-                       + [stats.poisson.sf(hi - 1, lam)]) * k.size
-        chi2 = ((obs - exp) ** 2 / exp).sum()
-        assert stats.chi2.sf(chi2, len(obs) - 1) > 1e-4
+    M = np.full((1, 200, 1000), lam, np.float32)
+    out = np.empty(M.shape, np.float32)
+    K.detect(M, out, np.uint64(11), 1.0, 0.0, 1.0, 0.0, 0.0, 1e30, True, True, _LOGFACT,
+             *_poisson_tables(tables), _GUIDE)
+    k = out.ravel().astype(np.int64)
+    lo, hi = int(stats.poisson.ppf(0.001, lam)), int(stats.poisson.ppf(0.999, lam))
+    obs = np.array([(k <= lo).sum()] + [(k == v).sum() for v in range(lo + 1, hi)] + [(k >= hi).sum()])
+    exp = np.array([stats.poisson.cdf(lo, lam)] + [stats.poisson.pmf(v, lam) for v in range(lo + 1, hi)]
+                   + [stats.poisson.sf(hi - 1, lam)]) * k.size
+    chi2 = ((obs - exp) ** 2 / exp).sum()
+    assert stats.chi2.sf(chi2, len(obs) - 1) > 1e-4
 
 
 def test_same_seed_same_bytes_other_seed_differs(beads):
