@@ -116,12 +116,22 @@ def msd_from_run(run, stride: int = 1) -> pd.DataFrame:
     from .run import Run, load_run
     if not isinstance(run, Run):
         run = load_run(run)
-    taps = run.taps
-    r0 = run.unwrapped(0)
+    g = run._group()
+    taps = g["taps"][:]
+    L = run.L
+    block = max(1, int(g["positions"].chunks[0]))
+    r0 = None
     rows = []
-    for f in range(0, taps.size, stride):
-        dr = (run.unwrapped(f) - r0) / 2.0
-        rows.append((int(taps[f]), float(np.mean((dr ** 2).sum(axis=1)))))
+    for f0 in range(0, taps.size, block):
+        f1 = min(taps.size, f0 + block)
+        p = g["positions"][f0:f1]
+        p[..., :2] += L * g["images"][f0:f1]
+        if r0 is None:
+            r0 = p[0].copy()
+        for f in range(f0, f1):
+            if f % stride == 0:
+                dr = (p[f - f0] - r0) / 2.0
+                rows.append((int(taps[f]), float(np.mean((dr ** 2).sum(axis=1)))))
     return pd.DataFrame(rows, columns=["tap", "msd_sim_D2"])
 
 

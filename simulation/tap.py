@@ -40,6 +40,40 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   once, so re-trying every sweep cannot let a jump through); a move that
   would take the sphere beyond d*_i downwards is refused and the sphere is
   frozen where it is for the rest of the tap (an obstacle for the others).
+
+Calibration (free parameters: step s, noise; fixed once: s = 0.02 R, noise = 0)
+-----------------------------------------------------------------------------
+Measured at N = 4096, L = 32 R, eps = 0.05, seed 1, 250 taps each, on the
+project's 2-core machine (Dec 2026).  dPhi: bulk Phi rise over the 250 taps;
+disp: mean per-tap |dr| (D); jumps: net per-tap displacement > 0.25 D with
+dz < 0, anywhere (bulk: pre-tap centre in the bulk slab)::
+
+    variant               Phi_0   dPhi   disp 1-100  disp 200-250  jumps (bulk)
+    s=0.02, noise 0       0.561  0.0023    0.0066      0.0039       448 (284)
+      same, cell grid 14  0.559  0.0057    0.0066      0.0041       399 (240)
+      same, cell grid 13  0.562  0.0037    0.0062      0.0035       339 (191)
+    s=0.05, noise 0       0.561  0.0040    0.0059      0.0042       331 (160)
+    s=0.01, noise 0       0.561  0.0086    0.0096      0.0064       675 (362)
+    s=0.02, noise 0.1     0.553  0.0146    0.0136      0.0117       886 (455)
+    s=0.02, noise 0.3     0.554  0.0213    0.0227      0.0203      1351 (678)
+    s=0.02, noise 1.0     0.557  0.0337    0.0396      0.0353      2242 (1000)
+
+(the "cell grid" rows change only the order in which spheres are visited: the
+spread they show, ~+-20% in jumps and a factor 2 in dPhi, is the chaotic
+sample-to-sample scatter of one run.)  Choices and reasons:
+
+* noise = 0: the only target that constrains it without being the jump
+  count is the cage displacement, 0.0038 D per tap in the PRL; noise = 0
+  gives 0.004-0.007 D, and any noise >= 0.1 raises it 3-10 fold (and the
+  jumps with it).
+* s = 0.02 R: one fifth of the largest gap the dilation opens between two
+  touching spheres (eps D = 0.1 R at eps = 0.05), so that the collective fall
+  is resolved in several steps per gap.  The results are *not* converged in
+  s (smaller steps compact faster and jump more), so s is a model parameter,
+  stated here, not a numerical detail.
+* The jump count is left where the model puts it: ~350-450 in the first 250
+  taps, several times the PRL's "about 100 in 10^4 taps".  No constant was
+  tuned to reach 100.
 """
 
 from __future__ import annotations
