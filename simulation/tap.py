@@ -281,6 +281,8 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
         displacement above 0.2/0.25/0.35 D with dz < 0, anywhere),
         jumps_025_bulk (those whose pre-tap centre was in the bulk slab),
         sweeps, capped, min_gap_R, min_z_R (lowest centre above z = 1),
+        unsupported (spheres left with v* != 0: only inhibited spheres frozen in
+        mid-fall can be, so 0 without inhibition),
         n_inhibited, n_undone, h_surface_R, bulk_lo_R, bulk_hi_R, mean_dz_D.
         ``jumps``: the events above the lowest threshold.
     """
@@ -324,6 +326,7 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
     row["jumps_025_bulk"] = int(np.count_nonzero(down & (d > 0.5) & inbulk))
     row.update({
         "sweeps": int(sweeps), "capped": bool(capped), "min_gap_R": float(gap),
+        "unsupported": int(K.unsupported(state.pos, L, nc)),
         "min_z_R": float(zgap), "n_inhibited": int(n_inh), "n_undone": int(n_undone),
         "h_surface_R": float(bulk_limits(state.pos, L, 0.0, 0.0)[1]),
         "bulk_lo_R": float(lo), "bulk_hi_R": float(hi),
@@ -352,6 +355,7 @@ def tap0_row(cfg: SimConfig, state: State) -> dict:
         row[f"jumps_{round(thr * 100):03d}"] = 0
     row["jumps_025_bulk"] = 0
     row.update({"sweeps": 0, "capped": False, "min_gap_R": float(gap), "min_z_R": float(zgap),
+                "unsupported": int(K.unsupported(state.pos, L, nc)),
                 "n_inhibited": 0, "n_undone": 0,
                 "h_surface_R": float(bulk_limits(state.pos, L, 0.0, 0.0)[1]),
                 "bulk_lo_R": float(lo), "bulk_hi_R": float(hi), "median_disp_D": 0.0,

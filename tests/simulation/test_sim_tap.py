@@ -78,6 +78,7 @@ def test_taps_keep_hard_sphere_constraints_and_supports():
         _check_packing(cfg, state)
         assert not r.row["capped"]
         assert r.row["min_gap_R"] >= -2e-9
+        assert r.row["unsupported"] == 0
         assert K.unsupported(state.pos, cfg.box, cell_columns(cfg)) == 0
         assert 0 < r.row["mean_disp_D"] < 0.5
 
