@@ -331,6 +331,14 @@ class Run:
         p[:, :2] += self.L * g["images"][frame]
         return p
 
+    def phi_profile(self, frame: int, dz: float = 0.5):
+        """Packing-fraction profile Phi(z) of stored frame ``frame`` in slabs of ``dz`` R.
+
+        Returns ``(z_centres_R, phi)``; see :func:`simulation.packing.phi_profile`.
+        """
+        from .packing import phi_profile
+        return phi_profile(self.positions(frame), self.L, dz=dz)
+
     def frame_of_tap(self, tap: int) -> int:
         """Index of the frame holding the packing after ``tap``."""
         idx = np.flatnonzero(self.taps == tap)

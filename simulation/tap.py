@@ -313,6 +313,9 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
     cnt = np.bincount(k)
     state.layer_mean_d = np.where(cnt > 0, sums / np.maximum(cnt, 1), d.mean())
     gap, zgap = K.min_gap(state.pos, L, nc)
+    if gap < -2e-9 or zgap < 0.0:  # hard-sphere invariants, checked every tap
+        raise RuntimeError(f"tap {tap}: hard-sphere constraint violated (min gap {gap:.3g} R, "
+                           f"lowest centre {zgap:.3g} R above z = R); this is a bug, please report it")
     lo, hi = bulk_limits(state.pos, L, cfg.floor_exclusion, cfg.surface_exclusion)
     row = {
         "tap": tap,

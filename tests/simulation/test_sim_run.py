@@ -57,6 +57,10 @@ def test_run_directory_contract(tmp_path):
     for thr, col in ((0.2, "jumps_020"), (0.25, "jumps_025"), (0.35, "jumps_035")):
         counts = jumps[jumps["d_D"] > thr].groupby("tap").size()
         assert phi.set_index("tap")[col].drop(0).sum() == counts.sum()
+    z, prof = run.phi_profile(6, dz=1.0)
+    assert np.all((prof >= 0) & (prof < 0.75))
+    # the profile integrates to the total sphere volume
+    assert prof.sum() * 1.0 * 64.0 == pytest.approx(96 * 4 / 3 * np.pi, rel=1e-9)
     # mean displacement column equals the stored frames
     d = np.linalg.norm(run.unwrapped(3) - run.unwrapped(2), axis=1).mean() / 2
     assert run.phi.loc[3, "mean_disp_D"] == pytest.approx(d, rel=1e-12)
