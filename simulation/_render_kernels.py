@@ -22,6 +22,8 @@ __all__ = [
     "blur_z",
     "detect",
     "poisson_sample",
+    "poisson_split",
+    "ziggurat_tables",
 ]
 
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
@@ -64,9 +66,22 @@ def _corner_abs(u, v, r2, r):
         return u * v
     t = math.sqrt(max(r2 - v * v, 0.0))  # where the circle meets y = v; t < u here
     w = math.sqrt(max(r2 - u * u, 0.0))
-    # int_t^u sqrt(r^2 - s^2) ds, asin(u/r) - asin(t/r) folded into one atan2
-    ang = math.atan2(u * v - w * t, w * v + u * t)
-    return 0.5 * (t * v + u * w + r2 * ang)
+    # int_t^u sqrt(r^2 - s^2) ds, asin(u/r) - asin(t/r) folded into one angle
+    return 0.5 * (t * v + u * w + r2 * _atan_ratio(u * v - w * t, w * v + u * t))
+
+
+@njit(cache=True, inline="always")
+def _atan_ratio(num, den):
+    """atan2(num, den) for num >= 0, den > 0; a short series when the angle is small.
+
+    The arc cut off by a pixel corner just outside a circle subtends a small
+    angle; below num/den = 1/8 the odd series to z^11 is exact to 1e-13.
+    """
+    if num < 0.125 * den:
+        z = num / den
+        z2 = z * z
+        return z * (1.0 - z2 * (1.0 / 3.0 - z2 * (0.2 - z2 * (1.0 / 7.0 - z2 * (1.0 / 9.0 - z2 / 11.0)))))
+    return math.atan2(num, den)
 
 
 @njit(cache=True, inline="always")
@@ -459,6 +474,8 @@ def poisson_split(lam, state, logfact, cdf, off, length, guide, G):
     d = lam - m
     if d > 0.0:
         state, u = _uniform(state)
+        if u <= 1.0 - d:  # 1 - d <= exp(-d) = P(0): accept 0 without the exponential
+            return float(k), state
         p = math.exp(-d)
         F = p
         j = 0
@@ -470,23 +487,64 @@ def poisson_split(lam, state, logfact, cdf, off, length, guide, G):
     return float(k), state
 
 
+def ziggurat_tables():
+    """Tables (kn, wn, fn) of Marsaglia & Tsang's 128-strip normal ziggurat (J. Stat. Soft. 5, 8, 2000)."""
+    m1 = 2147483648.0
+    dn = 3.442619855899
+    tn = dn
+    vn = 9.91256303526217e-3
+    kn = np.zeros(128)
+    wn = np.zeros(128)
+    fn = np.zeros(128)
+    q = vn / math.exp(-0.5 * dn * dn)
+    kn[0] = (dn / q) * m1
+    kn[1] = 0.0
+    wn[0] = q / m1
+    wn[127] = dn / m1
+    fn[0] = 1.0
+    fn[127] = math.exp(-0.5 * dn * dn)
+    for i in range(126, 0, -1):
+        dn = math.sqrt(-2.0 * math.log(vn / dn + math.exp(-0.5 * dn * dn)))
+        kn[i + 1] = (dn / tn) * m1
+        tn = dn
+        fn[i] = math.exp(-0.5 * dn * dn)
+        wn[i] = dn / m1
+    return kn, wn, fn
+
+
+_S32 = np.uint64(32)
+_M127 = np.uint64(127)
+
+
 @njit(cache=True, inline="always")
-def _normal_pair(state):
-    """Two independent standard normal deviates (Marsaglia's polar method)."""
+def _normal(state, kn, wn, fn):
+    """One standard normal deviate (ziggurat; index and value from separate bits of one draw)."""
     while True:
-        state, u1 = _uniform(state)
-        state, u2 = _uniform(state)
-        x = 2.0 * u1 - 1.0
-        y = 2.0 * u2 - 1.0
-        s = x * x + y * y
-        if 0.0 < s < 1.0:
-            f = math.sqrt(-2.0 * math.log(s) / s)
-            return x * f, y * f, state
+        state = state + _GOLDEN
+        z = _mix(state)
+        iz = np.int64(z & _M127)
+        hz = np.float64(np.int64(z >> _S32) - 2147483648)
+        if abs(hz) < kn[iz]:
+            return hz * wn[iz], state
+        if iz == 0:  # tail beyond r, Marsaglia's exponential method
+            r = 3.442619855899
+            while True:
+                state, u1 = _uniform(state)
+                state, u2 = _uniform(state)
+                x = -math.log(u1) / r
+                y = -math.log(u2)
+                if y + y >= x * x:
+                    break
+            return (r + x if hz > 0 else -r - x), state
+        x = hz * wn[iz]
+        state, u = _uniform(state)
+        if fn[iz] + u * (fn[iz - 1] - fn[iz]) < math.exp(-0.5 * x * x):
+            return x, state
 
 
 @njit(cache=True, parallel=True)
 def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding, logfact,
-           cdf, off, length, guide, G):
+           cdf, off, length, guide, G, kn, wn, fn):
     """Detector: photons, shot noise, read noise, gain, offset, rounding, saturation.
 
     Parameters
@@ -514,6 +572,8 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         ``log(k!)`` for k = 0, 1, ... (speeds up the Poisson rejection step).
     cdf, off, length, guide, G
         Poisson CDF tables of the integer means (see :func:`poisson_split`).
+    kn, wn, fn
+        Ziggurat tables of the read-noise normal deviates (:func:`ziggurat_tables`).
     """
     nz, ny, nx = M.shape
     for k in prange(nz):
@@ -531,13 +591,9 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
                     n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, G)
                     cnt[i] = n
                 if read_noise > 0.0:
-                    for i in range(0, nx - 1, 2):
-                        g1, g2, state = _normal_pair(state)
-                        cnt[i] += read_noise * g1
-                        cnt[i + 1] += read_noise * g2
-                    if nx % 2 == 1:
-                        g1, g2, state = _normal_pair(state)
-                        cnt[nx - 1] += read_noise * g1
+                    for i in range(nx):
+                        g, state = _normal(state, kn, wn, fn)
+                        cnt[i] += read_noise * g
             else:
                 for i in range(nx):
                     cnt[i] = lam[i]

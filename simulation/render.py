@@ -54,7 +54,7 @@ PRESETS = ("ideal", "realistic", "lowsnr", "section")
 _DTYPES = {"uint8": np.uint8, "uint16": np.uint16, "float32": np.float32}
 #: log(k!) for k < 4096, for the Poisson sampler.
 _LOGFACT = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, 4096, dtype=np.float64)))])
-_GUIDE = 32
+_GUIDE = 128
 
 
 def _poisson_tables(m_max: int):
@@ -62,12 +62,19 @@ def _poisson_tables(m_max: int):
     return _poisson_tables_cached(int(min(max(m_max, 1), 4096)))
 
 
+@functools.lru_cache(maxsize=1)
+def _ziggurat():
+    from ._render_kernels import ziggurat_tables
+
+    return ziggurat_tables()
+
+
 @functools.lru_cache(maxsize=8)
 def _poisson_tables_cached(m_max: int):
     from scipy.special import gammaln
 
     cdfs, off, length = [], np.zeros(m_max, np.int64), np.zeros(m_max, np.int64)
-    guide = np.zeros(m_max * _GUIDE, np.int64)
+    guide = np.zeros(m_max * _GUIDE, np.int32)
     pos = 0
     for m in range(m_max):
         kmax = m + int(math.ceil(12.0 * math.sqrt(m))) + 12
@@ -665,7 +672,7 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
                              if params.noise else 1)
     K.detect(P, out, _stream_key(params.seed, tap), float(params.photons), float(params.background),
              float(params.gain), float(params.read_noise_e), float(params.offset_adu), params.vmax,
-             bool(params.noise), params.dtype != "float32", _LOGFACT, *tables, _GUIDE)
+             bool(params.noise), params.dtype != "float32", _LOGFACT, *tables, _GUIDE, *_ziggurat())
     if timings is not None:
         timings.update(geometry=t1 - t0, shade_psf=t2 - t1, detector=clock() - t2)
     return out[0] if params.section_z_um is not None else out

@@ -214,34 +214,38 @@ def run(args) -> int:
     render_image(centres, radii, params, small, check=False)
     warm = time.perf_counter() - t
 
-    fast, stages = [], []
+    fast, cpu, stages = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(max(1, args.repeat)):
             tm = {}
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             img = render_image(centres, radii, params, window, timings=tm)
             t_w = time.perf_counter()
             _write(img, params, spacing, origin, tmp)
             tm["write"] = time.perf_counter() - t_w
             fast.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
             stages.append(tm)
         t_fast = float(np.median(fast))
         res = {"shape": list(shape), "voxels": nvox, "voxel_um": list(spacing), "diameter_px": args.diameter_px,
                "beads": int(len(centres)), "preset": params.name, "threads": numba.get_num_threads(),
                "loadavg_1min_before": load, "warmup_s": warm, "fast_s": fast, "fast_median_s": t_fast,
-               "fast_voxels_per_s": nvox / t_fast,
+               "fast_voxels_per_s": nvox / t_fast, "fast_cpu_s": cpu,
+               "fast_voxels_per_cpu_s": nvox / float(np.median(cpu)),
                "fast_stages_median_s": {k: float(np.median([s[k] for s in stages])) for k in stages[0]},
                "python": sys.version.split()[0], "machine": platform.machine(),
                "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
         print(f"  numba renderer: {t_fast:.2f} s median of {len(fast)} ({', '.join(f'{v:.2f}' for v in fast)}) "
-              f"-> {nvox / t_fast / 1e6:.1f} M voxels/s; stages " +
+              f"-> {nvox / t_fast / 1e6:.1f} M voxels/s ({nvox / float(np.median(cpu)) / 1e6:.1f} M per CPU-second, "
+              f"CPU/wall {float(np.median(cpu)) / t_fast:.2f}); stages " +
               ", ".join(f"{k} {v:.2f} s" for k, v in res["fast_stages_median_s"].items()))
         if not args.no_reference:
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             ref = reference_render(centres, radii, params, window, seed=params.seed)
             _write(ref, params, spacing, origin, tmp)
             t_ref = time.perf_counter() - t
-            res.update(reference_s=t_ref, reference_voxels_per_s=nvox / t_ref, speedup=t_ref / t_fast)
+            res.update(reference_s=t_ref, reference_cpu_s=time.process_time() - c,
+                       reference_voxels_per_s=nvox / t_ref, speedup=t_ref / t_fast)
             print(f"  numpy/scipy reference: {t_ref:.2f} s -> {nvox / t_ref / 1e6:.1f} M voxels/s; "
                   f"speed-up {t_ref / t_fast:.1f}x")
             # same statistics: whole image and the bright fluid (noise-free image above 0.9 of its maximum)

@@ -9,7 +9,7 @@ import pytest
 from conftest import random_packing
 
 from simulation import _render_kernels as K
-from simulation.render import _GUIDE, _LOGFACT, RenderParams, _poisson_tables, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
+from simulation.render import _GUIDE, _LOGFACT, RenderParams, _poisson_tables, _ziggurat, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
 
 WIN = Window((0.0, 1800.0), (0.0, 1440.0), (0.0, 720.0))
 
@@ -83,7 +83,7 @@ def test_poisson_sampler_pmf_small_and_large_mean(lam, tables):
     M = np.full((1, 200, 1000), lam, np.float32)
     out = np.empty(M.shape, np.float32)
     K.detect(M, out, np.uint64(11), 1.0, 0.0, 1.0, 0.0, 0.0, 1e30, True, True, _LOGFACT,
-             *_poisson_tables(tables), _GUIDE)
+             *_poisson_tables(tables), _GUIDE, *_ziggurat())
     k = out.ravel().astype(np.int64)
     lo, hi = int(stats.poisson.ppf(0.001, lam)), int(stats.poisson.ppf(0.999, lam))
     obs = np.array([(k <= lo).sum()] + [(k == v).sum() for v in range(lo + 1, hi)] + [(k >= hi).sum()])
@@ -91,6 +91,20 @@ def test_poisson_sampler_pmf_small_and_large_mean(lam, tables):
                    + [stats.poisson.sf(hi - 1, lam)]) * k.size
     chi2 = ((obs - exp) ** 2 / exp).sum()
     assert stats.chi2.sf(chi2, len(obs) - 1) > 1e-4
+
+
+def test_read_noise_is_standard_normal():
+    from scipy import stats
+
+    M = np.zeros((2, 500, 1000), np.float32)
+    out = np.empty(M.shape, np.float32)
+    K.detect(M, out, np.uint64(4), 1.0, 0.0, 1.0, 1.0, 100.0, 1e30, True, False, _LOGFACT,
+             *_poisson_tables(2), _GUIDE, *_ziggurat())
+    g = out.ravel().astype(np.float64) - 100.0
+    assert abs(g.mean()) < 5 * 1 / np.sqrt(g.size) and g.var() == pytest.approx(1.0, abs=0.005)
+    assert stats.kurtosis(g) == pytest.approx(0.0, abs=0.03)
+    assert stats.kstest(g, "norm").pvalue > 1e-4
+    assert (np.abs(g) > 3.442619855899).mean() == pytest.approx(2 * stats.norm.sf(3.442619855899), rel=0.1)
 
 
 def test_same_seed_same_bytes_other_seed_differs(beads):
