@@ -1015,8 +1015,8 @@ def _count_jumps(j, axis, tap_list, params, win, source) -> int:
     return int((inside & z_ok & in_taps).sum())
 
 
-def _truth_rows(tap, ids, copy, c, r, params: RenderParams, window: Window, prev: dict | None):
-    """Truth of one image; ``prev`` maps particle -> centre (z, y, x) at the previous image."""
+def _truth_rows(tap, ids, copy, c, r, params: RenderParams, window: Window, disp: pd.Series | None):
+    """Truth of one image; ``disp`` maps particle -> displacement since the previous image, in D."""
     D = params.diameter_um
     if params.section_z_um is None:
         (nz, ny, nx), origin = window.grid(params.voxel_um)
@@ -1033,12 +1033,7 @@ def _truth_rows(tap, ids, copy, c, r, params: RenderParams, window: Window, prev
         vis = np.where(rap > 0, area / np.maximum(np.pi * rap ** 2, 1e-300), 0.0)
     keep = vis > 0
     ids, copy, c, r, vis = ids[keep], copy[keep], c[keep], r[keep], vis[keep]
-    d = np.full(len(ids), np.nan)
-    if prev is not None:
-        for n, (p, cc) in enumerate(zip(ids, c)):
-            q = prev.get(int(p))
-            if q is not None:
-                d[n] = float(np.linalg.norm(cc - q)) / D
+    d = np.full(len(ids), np.nan) if disp is None else disp.reindex(ids).to_numpy(float)
     df = pd.DataFrame({
         "tap": np.full(len(ids), int(tap), np.int64), "particle": ids.astype(np.int64),
         "x_um": c[:, 2], "y_um": c[:, 1], "z_um": c[:, 0], "r_um": r, "visible": vis, "d_D": d,
@@ -1143,8 +1138,15 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     truth = []
     prev = None
     for t, (ids, copy, c, r) in zip(taps, placed):
-        truth.append(_truth_rows(t, ids, copy, c, r, params, window, prev))
-        prev = {int(p): cc for p, cc, cp in zip(ids, c, copy) if cp == 0}
+        # displacements from the unwrapped positions: the same for every periodic copy
+        pid, xyz, _ = source.frame(t)
+        now = pd.DataFrame(xyz, index=pid)
+        disp = None
+        if prev is not None:
+            diff = now - prev.reindex(now.index)
+            disp = pd.Series(np.sqrt((diff.to_numpy() ** 2).sum(axis=1)) / params.diameter_um, index=now.index)
+        truth.append(_truth_rows(t, ids, copy, c, r, params, window, disp))
+        prev = now
     truth = pd.concat(truth, ignore_index=True)
 
     def images() -> Iterator[np.ndarray]:

@@ -137,3 +137,16 @@ def test_cli_render_around_jumps(tmp_path):
     assert side["provenance"]["around_jumps"]["in_scored_volume"] >= 2
     truth = pd.read_parquet(tmp_path / "s" / "truth.parquet")
     assert truth["jumped"].sum() == 2
+
+
+def test_displacement_across_the_periodic_edge_uses_unwrapped_positions(tmp_path):
+    L = 12.0
+    pos = np.array([[[0.2, 6.0, 1.0], [6.0, 6.0, 1.0]], [[11.9, 6.0, 1.0], [6.0, 6.0, 1.0]]])
+    images = np.array([[[0, 0], [0, 0]], [[-1, 0], [0, 0]]], np.int32)  # sphere 0 moved by -0.3 R
+    run = write_fake_run(tmp_path / "run", pos, images, [0, 1], L)
+    p = RenderParams.preset("ideal")
+    out = render_sequence(run, tmp_path / "seq", params=p, window=Window((0.0, 3600.0), (0.0, 3600.0), (0, 600)))
+    truth = pd.read_parquet(out / "truth.parquet")
+    moved = truth[(truth["tap"] == 1) & (truth["particle"] == 0)]
+    assert len(moved) == 2 and moved["d_D"].to_numpy() == pytest.approx([0.15, 0.15])
+    assert not truth["jumped"].any()
