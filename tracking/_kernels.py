@@ -200,7 +200,7 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
             p[u] += step[u]
         if p[3] < 0.3 * R0:
             p[3] = 0.3 * R0
-        if smax < 1e-4 * voxel[2]:
+        if smax < 1e-3 * voxel[2]:
             converged = True  # one more pass refreshes J and the cost at the final point
         it += 1
     for u in range(NPAR):

@@ -73,7 +73,7 @@ class RefineResult:
     levels : ndarray (N, 5)
         Local dark level a, fluid level b0 and its slopes (bz, by, bx) per R, ADU.
     rms : ndarray (N,)
-        Residual RMS of each bead's fit, ADU.
+        Weighted residual RMS of each bead's fit, in units of the noise (about 1 for a good fit).
     nvox : ndarray (N,)
         Voxels used in each fit.
     """
@@ -84,6 +84,7 @@ class RefineResult:
     levels: np.ndarray
     rms: np.ndarray
     nvox: np.ndarray
+    noise: tuple[float, float] = (1.0, 0.0)
 
 
 def _initial_levels(image, centres, radii, origin, voxel):
@@ -115,7 +116,7 @@ def noise_model(image, centres, radii, levels, *, voxel_um, origin_um, psf_sigma
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
-                 active=None) -> RefineResult:
+                 active=None, noise=None) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -142,6 +143,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         Starting intensity levels (a, b0, b1); estimated from the image if omitted.
     active : array of bool (N,), optional
         Beads to fit; the others are frozen obstacles (warm starts).
+    noise : (v0, v1), optional
+        Voxel variance model v0 + v1 f in ADU^2 (f the model's fluid fraction);
+        estimated from the residuals after the first sweep if omitted.
 
     Returns
     -------
@@ -162,7 +166,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     p = np.empty((n, K.NPAR))
     cov = np.zeros((n, K.NPAR, K.NPAR))
     stats = np.zeros((n, 4))
-    v0, v1 = 1.0, 0.0
+    v0, v1 = (1.0, 0.0) if noise is None else (float(noise[0]), float(noise[1]))
     for sweep in range(max(1, n_sweeps)):
         pall = np.zeros(img.shape, np.float64)
         K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
@@ -171,13 +175,14 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])
-        if sweep == 0 and n_sweeps > 1:
+        if sweep == 0 and n_sweeps > 1 and noise is None:
             v0, v1 = noise_model(img, centres, radii, lv, voxel_um=voxel_um, origin_um=origin_um,
                                  psf_sigma_um=psf_sigma_um)
     var = np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :4], 0.0, None)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan))  # in noise sd
-    return RefineResult(centres.copy(), radii.copy(), np.sqrt(var), lv.copy(), rms, stats[:, 1].astype(np.int64))
+    return RefineResult(centres.copy(), radii.copy(), np.sqrt(var), lv.copy(), rms, stats[:, 1].astype(np.int64),
+                        (v0, v1))
 
 
 def model_image(shape, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0)):

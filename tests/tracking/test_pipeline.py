@@ -1,0 +1,133 @@
+"""The tracker end to end on model stacks with known positions: accuracy, links, a jump, resume, errors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import acquisition as aq
+from acquisition.errors import ParameterError
+from tracking import TrackConfig, rerun_jumps, track
+from tracking.refine import model_image
+
+VOX = (24.0, 12.0, 12.0)
+PSF = (24.0, 12.0)
+R = 300.0
+SHAPE = (54, 150, 150)
+
+
+def _scene(seed=0, n_taps=4, jump_tap=2):
+    """Eight beads in two layers, loosely packed; bead 5 jumps 0.35 D sideways-down at ``jump_tap``."""
+    rng = np.random.default_rng(seed)
+    base = np.array([[330 + k * 640, 330 + i * 860, 330 + j * 860] for k in range(2) for i in range(2) for j in range(2)],
+                    float) + rng.normal(0, 5, (8, 3))
+    traj = [base]
+    for t in range(1, n_taps):
+        step = traj[-1] + rng.normal(0, 1.8, base.shape)  # cage motion ~0.003 D
+        if t == jump_tap:
+            step[5] += np.array([-60.0, 130.0, 150.0])     # 0.35 D, into free space
+        traj.append(step)
+    return traj
+
+
+def _write(tmp_path, traj, noise=True, seed=0):
+    rng = np.random.default_rng(seed + 100)
+
+    def images():
+        for c in traj:
+            f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF), 0, 1)
+            img = 100.0 + 200.0 * f
+            if noise:
+                img = img + rng.normal(0, 1, img.shape) * np.sqrt(16 + 400 * f)
+            yield img.astype(np.float32)
+
+    return aq.write_sequence(tmp_path / "seq", images(), taps=range(len(traj)), voxel_um=VOX, diameter_um=2 * R)
+
+
+def _matched_errors(positions, traj):
+    from scipy.spatial import cKDTree
+
+    errs = []
+    for t, c in enumerate(traj):
+        got = positions[positions.tap == t][["z_um", "y_um", "x_um"]].to_numpy()
+        d, idx = cKDTree(c).query(got)
+        assert len(got) == len(c) and len(set(idx)) == len(c)
+        errs.append(got - c[idx])
+    return np.concatenate(errs)
+
+
+def test_track_finds_links_and_catalogues_the_jump(tmp_path):
+    traj = _scene()
+    seq = _write(tmp_path, traj)
+    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False, csv=True)
+    pos = res.positions
+    assert set(pos.tap) == {0, 1, 2, 3} and pos.particle.nunique() == 8
+    err = _matched_errors(pos, traj)
+    assert np.sqrt((err**2).mean(axis=0)).max() < 0.6   # micrometres = 0.001 D
+    assert np.isfinite(pos[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].to_numpy()).all()
+    # the trackpy columns are the positions in voxels
+    np.testing.assert_allclose(pos.x, pos.x_um / VOX[2])
+    np.testing.assert_allclose(pos.z, pos.z_um / VOX[0])
+    j = res.jumps
+    assert len(j) == 1 and int(j.tap[0]) == 2
+    assert j.d_D[0] == pytest.approx(np.linalg.norm([-60, 130, 150]) / 600, abs=0.01)
+    assert bool(j.downward[0]) and j.ratio[0] > 10
+    jumper = pos[(pos.tap == 2) & np.isclose(pos.x_um, j.x_um[0])].particle.iloc[0]
+    assert jumper == j.particle[0]
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["summary"]["n_jumps"] == 1 and run["summary"]["empty_catalogue_reason"] == ""
+    assert [t["mode"] for t in run["taps"]] == ["cold", "warm", "warm", "warm"]
+    assert run["input"]["hashes"] and run["units"]["length"] == "um"
+    for name in ("positions.parquet", "jumps.parquet", "positions.csv", "jumps.csv"):
+        assert (tmp_path / "out" / name).is_file()
+
+
+def test_track_resumes_finished_taps(tmp_path):
+    traj = _scene(seed=1, n_taps=3)
+    seq = _write(tmp_path, traj, seed=1)
+    cfg = TrackConfig(psf_sigma_um=PSF)
+    first = track(seq, tmp_path / "out", config=cfg, progress=False)
+    parts = sorted((tmp_path / "out" / "parts").glob("tap_*.parquet"))
+    stamps = [p.stat().st_mtime_ns for p in parts]
+    (parts[-1]).unlink()            # as if interrupted during the last tap
+    (parts[-1].with_suffix(".json")).unlink()
+    again = track(seq, tmp_path / "out", config=cfg, progress=False)
+    assert [p.stat().st_mtime_ns for p in parts[:-1]] == stamps[:-1]   # finished taps were not redone
+    np.testing.assert_allclose(again.positions[["x_um", "y_um", "z_um"]], first.positions[["x_um", "y_um", "z_um"]],
+                               atol=1e-9)
+    with pytest.raises(ParameterError, match="tracked with other parameters"):
+        track(seq, tmp_path / "out", config=cfg.replace(jump_ratio=5.0), progress=False)
+
+
+def test_one_tap_gives_an_empty_catalogue_with_its_reason(tmp_path):
+    seq = _write(tmp_path, _scene(n_taps=1), noise=False)
+    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False)
+    assert len(res.jumps) == 0 and "only one tap" in res.run["summary"]["empty_catalogue_reason"]
+    assert len(res.positions) == 8
+    res2 = rerun_jumps(tmp_path / "out", jump_min_D=0.2)
+    assert len(res2) == 0
+
+
+def test_bad_diameter_is_refused_before_work(tmp_path):
+    seq = _write(tmp_path, _scene(n_taps=1), noise=False)
+    with pytest.raises(ParameterError, match="only 2.0 voxels wide"):
+        track(seq, None, config=TrackConfig(diameter_um=24.0), progress=False)
+    with pytest.raises(ParameterError, match="diameter_um=-1"):
+        TrackConfig(diameter_um=-1)
+
+
+def test_parallel_blocks_on_a_local_dask_cluster_match_serial(tmp_path):
+    """Two blocks of taps on a real dask LocalCluster (processes): same beads, links and jump as one process."""
+    traj = _scene(seed=2)
+    seq = _write(tmp_path, traj, seed=2)
+    serial = track(seq, tmp_path / "serial", config=TrackConfig(psf_sigma_um=PSF), progress=False)
+    par = track(seq, tmp_path / "par", config=TrackConfig(psf_sigma_um=PSF, workers=2), progress=False)
+    run = json.loads((tmp_path / "par" / "run.json").read_text())
+    assert [t["mode"] for t in run["taps"]] == ["cold", "warm", "cold", "warm"]  # block 2 starts cold
+    a = serial.positions.sort_values(["tap", "x_um"])[["x_um", "y_um", "z_um"]].to_numpy()
+    b = par.positions.sort_values(["tap", "x_um"])[["x_um", "y_um", "z_um"]].to_numpy()
+    np.testing.assert_allclose(a, b, atol=0.1)   # micrometres: cold and warm fits meet at the same optimum
+    assert par.positions.particle.nunique() == 8
+    assert list(par.jumps.tap) == list(serial.jumps.tap) == [2]

@@ -1,0 +1,70 @@
+"""Subcommands of the tracker: ``track`` and ``jumps``."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def _track(args) -> int:
+    from acquisition import open_sequence
+
+    from .config import TrackConfig
+    from .pipeline import track
+
+    seq = open_sequence(args.seq, voxel_um=args.voxel_um, diameter_um=args.diameter_um, channel=args.channel,
+                        axes=args.axes)
+    psf = tuple(args.psf_um) if args.psf_um else None
+    cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
+                      warm_start=not args.cold)
+    res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
+    s = res.run["summary"]
+    print(f"{s['n_positions']} positions of {s['n_particles']} beads over {len(seq)} taps; {s['n_jumps']} jumps"
+          + (f" ({s['empty_catalogue_reason']})" if s["empty_catalogue_reason"] else ""))
+    print(f"wrote {res.out}/positions.parquet, jumps.parquet, run.json")
+    return 0
+
+
+def _jumps(args) -> int:
+    from .pipeline import rerun_jumps
+
+    j = rerun_jumps(args.dir, jump_ratio=args.ratio, jump_min_D=args.threshold, cage_min_change=args.cage)
+    print(f"{len(j)} jumps; wrote {args.dir}/jumps.parquet")
+    return 0
+
+
+def _floats(n):
+    def parse(text):
+        try:
+            vals = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated numbers") from None
+        if len(vals) != n:
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated numbers")
+        return vals
+    return parse
+
+
+def register(sub) -> None:
+    from acquisition._cli import add_sequence_options
+
+    p = sub.add_parser("track", help="track beads in a tap sequence: positions and jump catalogue",
+                       description="Find every bead in every tap (dark circles -> height from apparent radius -> "
+                                   "3D refinement), link them across taps and catalogue the jumps.")
+    p.add_argument("seq", help="the sequence: folder of per-tap TIFFs, .tif/.ome.tif, .zarr")
+    p.add_argument("--out", required=True, help="output folder (finished taps are kept: rerun to resume)")
+    add_sequence_options(p)
+    p.add_argument("--workers", type=int, default=1, help="parallel dask worker processes (default 1)")
+    p.add_argument("--scheduler", help="address of a running dask scheduler (e.g. tcp://host:8786)")
+    p.add_argument("--psf-um", type=_floats(2), metavar="SZ,SXY",
+                   help="Gaussian PSF widths sigma_z,sigma_xy in µm (default: fitted on the first tap)")
+    p.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
+    p.add_argument("--csv", action="store_true", help="also write positions.csv")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_track)
+
+    j = sub.add_parser("jumps", help="re-run the jump stage of a tracked folder with other thresholds")
+    j.add_argument("dir", help="output folder of tapjump track")
+    j.add_argument("--threshold", type=float, help="absolute displacement floor in D (default: as tracked)")
+    j.add_argument("--ratio", type=float, help="displacement over layer mean (default: as tracked)")
+    j.add_argument("--cage", type=int, help="neighbours lost+gained that break a cage (default: as tracked)")
+    j.set_defaults(func=_jumps)

@@ -1,0 +1,116 @@
+"""Tracker configuration: one dataclass, saved beside every output as JSON."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from dataclasses import dataclass
+
+from acquisition.errors import ParameterError
+
+__all__ = ["TrackConfig"]
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Parameters of :func:`tracking.track` (lengths in micrometres unless the name says D).
+
+    Attributes
+    ----------
+    diameter_um : float or None
+        Bead diameter D; None takes it from the sequence metadata (600 µm if absent).
+    psf_sigma_um : (float, float) or None
+        (sigma_z, sigma_xy) of the Gaussian PSF; None estimates them on the first tap.
+    n_sweeps : int
+        Jacobi sweeps of the 3D refinement on a cold (first) tap.
+    n_iter : int
+        Gauss-Newton iterations per bead per sweep.
+    warm_start : bool
+        Start each tap from the previous tap's positions and re-detect only
+        where the image disagrees with the prediction.
+    warm_sweeps : int
+        Refinement sweeps on a warm tap.
+    lost_chi : float
+        A warm fit whose residual RMS exceeds ``lost_chi`` times the tap's median
+        is treated as lost (jumped or left): it is dropped and its region re-detected.
+    min_visible : float
+        Smallest fraction of a bead (by the distance-transform peak, in R) that
+        is seeded.
+    search_range_D : float
+        Linking search range in bead diameters (jumps are 0.4-0.5 D, no other
+        centre can be closer than 1 D).
+    memory : int
+        Taps a bead may vanish (leaving and re-entering the volume) and keep its id.
+    layer_D : float
+        Thickness of the horizontal layers used for drift and the layer mean displacement, in D.
+    jump_ratio : float
+        A jump moves more than ``jump_ratio`` times its layer's mean displacement ...
+    jump_min_D : float
+        ... and more than this absolute floor, in D.
+    cage_min_change : int
+        Neighbours lost plus gained (Delaunay) for the cage test to count as broken.
+    workers : int
+        Parallel workers (dask processes); 1 runs in this process.
+    """
+
+    diameter_um: float | None = None
+    psf_sigma_um: tuple[float, float] | None = None
+    n_sweeps: int = 3
+    n_iter: int = 8
+    warm_start: bool = True
+    warm_sweeps: int = 1
+    lost_chi: float = 1.5
+    min_visible: float = 0.35
+    search_range_D: float = 0.6
+    memory: int = 3
+    layer_D: float = 1.0
+    jump_ratio: float = 10.0
+    jump_min_D: float = 0.1
+    cage_min_change: int = 2
+    workers: int = 1
+
+    def __post_init__(self):
+        def positive(name, allow_none=False):
+            v = getattr(self, name)
+            if v is None and allow_none:
+                return
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ParameterError(f"{name}={v!r} must be a positive number")
+
+        positive("diameter_um", allow_none=True)
+        for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible"):
+            positive(name)
+        for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ParameterError(f"{name}={v!r} must be an integer >= 1")
+        if self.psf_sigma_um is not None:
+            sz, sxy = self.psf_sigma_um
+            if not (sz >= 0 and sxy >= 0):
+                raise ParameterError(f"psf_sigma_um={self.psf_sigma_um!r} must be two widths >= 0 (sigma_z, sigma_xy)")
+        if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0:
+            raise ParameterError("jump_min_D, memory and cage_min_change must be >= 0")
+
+    def replace(self, **changes) -> "TrackConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        if d["psf_sigma_um"] is not None:
+            d["psf_sigma_um"] = list(d["psf_sigma_um"])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrackConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(d) - known
+        if unknown:
+            raise ParameterError(f"unknown tracker parameters {sorted(unknown)}; valid ones are {sorted(known)}")
+        d = dict(d)
+        if d.get("psf_sigma_um") is not None:
+            d["psf_sigma_um"] = tuple(d["psf_sigma_um"])
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)

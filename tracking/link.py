@@ -1,0 +1,122 @@
+"""Stage 4: register taps, link beads across taps with trackpy in physical units, remove drift per layer.
+
+The whole field may shift between taps (the sample moves on the stage); that
+rigid shift is measured from the images (phase correlation, see
+:func:`register_shift`) and removed before linking, so trackpy's search range
+only has to cover bead motion: 0.6 D catches jumps of 0.4-0.5 D, and no other
+centre can lie within 1 D of a bead (hard spheres).  Compaction drift differs
+between layers, so the drift is the *median* displacement per horizontal
+layer (robust to jumpers, unlike trackpy's mean ``compute_drift``).
+"""
+
+from __future__ import annotations
+
+import logging
+import warnings
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["register_shift", "link_taps", "layer_drift"]
+
+log = logging.getLogger(__name__)
+
+
+def register_shift(prev_norm, norm, voxel_um) -> np.ndarray:
+    """Rigid shift (z, y, x) in µm that maps the previous tap's image onto this one.
+
+    Phase correlation with 1/10-voxel upsampling on the normalised images; the
+    packing's own motion between taps is a tiny fraction of a voxel on average,
+    so what is measured is the stage motion.
+    """
+    from skimage.registration import phase_cross_correlation
+
+    shift, _, _ = phase_cross_correlation(np.asarray(norm, np.float32), np.asarray(prev_norm, np.float32),
+                                          upsample_factor=10, normalization=None)
+    return np.asarray(shift, float) * np.asarray(voxel_um, float)[-len(shift):]
+
+
+def _layers(z_um, diameter_um, layer_D, z0=None):
+    z0 = np.nanmin(z_um) if z0 is None else z0
+    return np.floor((np.asarray(z_um) - z0) / (layer_D * diameter_um)).astype(np.int64)
+
+
+def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float = 0.6, memory: int = 3,
+              shifts: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Link the beads of all taps into trajectories (adds ``particle``).
+
+    Parameters
+    ----------
+    beads : DataFrame
+        One row per bead per tap with ``tap, z_um, y_um, x_um``.
+    diameter_um : float
+        Bead diameter D.
+    search_range_D : float
+        Search range in D (in physical units, the same along every axis).
+    memory : int
+        Taps a bead may be missing and keep its identity.
+    shifts : DataFrame, optional
+        ``tap, shift_z_um, shift_y_um, shift_x_um``: rigid stage shift of each
+        tap relative to the previous one, removed before linking.
+
+    Returns
+    -------
+    DataFrame
+        ``beads`` with ``particle`` (int) and ``frame`` (the tap's index in the sequence).
+    """
+    import trackpy as tp
+
+    df = beads.copy()
+    taps = np.sort(df["tap"].unique())
+    df["frame"] = np.searchsorted(taps, df["tap"].to_numpy())
+    pos = ["z_um", "y_um", "x_um"]
+    reg = df[pos].to_numpy(float).copy()
+    if shifts is not None and len(shifts):
+        s = shifts.set_index("tap").reindex(taps).fillna(0.0)
+        cum = np.cumsum(s[["shift_z_um", "shift_y_um", "shift_x_um"]].to_numpy(float), axis=0)
+        reg -= cum[df["frame"].to_numpy()]
+    lk = pd.DataFrame({"z": reg[:, 0], "y": reg[:, 1], "x": reg[:, 2], "frame": df["frame"].to_numpy()})
+    tp.quiet()
+    with warnings.catch_warnings():
+        # trackpy 0.7 sorts with inplace=True, which pandas >= 3.1 deprecates; not ours to fix
+        warnings.filterwarnings("ignore", message="The inplace keyword in DataFrame.sort_values is deprecated")
+        linked = tp.link(lk, search_range=search_range_D * diameter_um, memory=memory, pos_columns=["z", "y", "x"],
+                         t_column="frame", link_strategy="auto")
+    df["particle"] = linked["particle"].to_numpy().astype(np.int64)
+    dup = df.duplicated(["frame", "particle"]).sum()
+    if dup:
+        raise RuntimeError(f"linking produced {dup} duplicate (tap, particle) rows")
+    return df
+
+
+def layer_drift(traj: pd.DataFrame, *, diameter_um: float, layer_D: float = 1.0) -> pd.DataFrame:
+    """Median displacement per tap and layer: ``tap, layer, dx_um, dy_um, dz_um, n``.
+
+    Only consecutive images of the same particle contribute; the layer is the
+    bead's height bin (``layer_D`` thick) before the tap.
+    """
+    d = _steps(traj)
+    if d.empty:
+        return pd.DataFrame(columns=["tap", "layer", "dx_um", "dy_um", "dz_um", "n"])
+    d["layer"] = _layers(d["z_before_um"], diameter_um, layer_D, z0=float(traj["z_um"].min()))
+    g = d.groupby(["tap", "layer"])
+    out = g[["dx_um", "dy_um", "dz_um"]].median()
+    out["n"] = g.size()
+    return out.reset_index()
+
+
+def _steps(traj: pd.DataFrame) -> pd.DataFrame:
+    """Per-particle displacement between consecutive frames (t-1 -> t), one row per tap and particle."""
+    t = traj.sort_values(["particle", "frame"])
+    same = (t["particle"].to_numpy()[1:] == t["particle"].to_numpy()[:-1]) & \
+           (np.diff(t["frame"].to_numpy()) == 1)
+    a = t.iloc[:-1][same]
+    b = t.iloc[1:][same]
+    out = pd.DataFrame({
+        "tap": b["tap"].to_numpy(), "particle": b["particle"].to_numpy(),
+        "x_before_um": a["x_um"].to_numpy(), "y_before_um": a["y_um"].to_numpy(), "z_before_um": a["z_um"].to_numpy(),
+        "x_um": b["x_um"].to_numpy(), "y_um": b["y_um"].to_numpy(), "z_um": b["z_um"].to_numpy(),
+    })
+    for ax in "xyz":
+        out[f"d{ax}_um"] = out[f"{ax}_um"] - out[f"{ax}_before_um"]
+    return out

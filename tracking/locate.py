@@ -1,0 +1,299 @@
+"""Locate every bead of one tap: cold (detect + height + refine) or warm (from the previous tap).
+
+:func:`locate_stack` is the per-tap unit of work of :func:`tracking.track`.
+A *cold* tap runs stage 1 (normalise, container, seeds), stage 2 (height from
+r(z)) and stage 3 (3D refinement).  A *warm* tap starts from the previous
+tap's beads, refines them, drops those the image no longer supports (a jump,
+a bead leaving the volume) and re-detects only where the image shows dark
+matter the model does not explain.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from .config import TrackConfig
+from .detect import Container, find_container, find_floor, fluid_levels, normalise, seed_beads
+from .height import stack_heights
+from .refine import effective_sigmas, model_image, refine_stack
+
+__all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "BEAD_COLUMNS"]
+
+#: Columns of the per-tap bead table (lengths in micrometres, image frame).
+BEAD_COLUMNS = ["z_um", "y_um", "x_um", "r_um", "sigma_z_um", "sigma_y_um", "sigma_x_um", "sigma_r_um",
+                "n_slices", "edge", "chi", "visible"]
+
+
+@dataclass
+class SceneInfo:
+    """What the first tap taught about the scene (reused by warm taps)."""
+
+    container: Container | None = None
+    z_floor_um: float | None = None
+    psf_sigma_um: tuple[float, float] = (0.0, 0.0)
+    noise: tuple[float, float] | None = None   # voxel variance v0 + v1 f, ADU^2
+
+
+@dataclass
+class TapResult:
+    """Beads of one tap and the bookkeeping of how they were found."""
+
+    beads: pd.DataFrame
+    mode: str                       # "cold" or "warm"
+    n_refit: int = 0                # beads refined
+    n_new: int = 0                  # beads re-detected on a warm tap
+    n_lost: int = 0                 # warm beads dropped
+    skipped_fraction: float = 0.0   # fraction of the cold-tap work a warm tap did not do
+    scene: SceneInfo = field(default_factory=SceneInfo)
+
+
+def _grid(shape, origin, voxel):
+    lo = np.asarray(origin, float) - 0.5 * np.asarray(voxel, float)
+    hi = lo + np.asarray(shape, float) * np.asarray(voxel, float)
+    return lo, hi
+
+
+def _visible_fraction(centres, radii, lo, hi, inside_fn=None):
+    """Fraction of each ball inside the imaged box (axis-separable estimate from Monte Carlo nodes)."""
+    rng = np.random.default_rng(12345)
+    u = rng.normal(size=(512, 3))
+    u /= np.linalg.norm(u, axis=1)[:, None]
+    u *= rng.random(512)[:, None] ** (1 / 3)
+    out = np.empty(len(centres))
+    for k, (c, r) in enumerate(zip(centres, radii)):
+        p = c + r * u
+        ok = np.all((p >= lo) & (p <= hi), axis=1)
+        out[k] = ok.mean()
+    return out
+
+
+def _table(res, centres, radii, n_slices, lo, hi):
+    edge = np.any((centres - radii[:, None] < lo) | (centres + radii[:, None] > hi), axis=1)
+    vis = _visible_fraction(centres, radii, lo, hi)
+    df = pd.DataFrame({
+        "z_um": centres[:, 0], "y_um": centres[:, 1], "x_um": centres[:, 2], "r_um": radii,
+        "sigma_z_um": res.sigma[:, 0], "sigma_y_um": res.sigma[:, 1], "sigma_x_um": res.sigma[:, 2],
+        "sigma_r_um": res.sigma[:, 3], "n_slices": n_slices.astype(np.int64), "edge": edge, "chi": res.rms,
+        "visible": vis,
+    })
+    for k, name in enumerate(["level_a", "level_b0", "level_bz", "level_by", "level_bx"]):
+        df[name] = res.levels[:, k]
+    return df
+
+
+def estimate_psf(image, centres, radii, *, voxel_um, origin_um, start=(None, None), n_beads: int = 8):
+    """Fit the Gaussian PSF widths (sigma_z, sigma_xy) in µm on the best-visible beads of one stack.
+
+    Minimises the summed residual of single-bead refinements over the two widths
+    (Nelder-Mead in log space); each evaluation refits centres, radii and levels.
+    """
+    from scipy.optimize import minimize
+
+    order = np.argsort(-np.asarray(radii))[: max(1, n_beads)]
+    c, r = np.asarray(centres)[order], np.asarray(radii)[order]
+    dz, dy, dx = voxel_um
+    x0 = np.log([start[0] or dz, start[1] or dx])
+
+    def cost(logs):
+        sz, sxy = np.exp(logs)
+        res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
+                           n_sweeps=1, n_iter=4)
+        return float(np.nansum(res.rms**2 * res.nvox))
+
+    opt = minimize(cost, x0, method="Nelder-Mead", options={"xatol": 0.02, "fatol": 1e-4, "maxiter": 60})
+    sz, sxy = np.exp(opt.x)
+    return float(sz), float(sxy)
+
+
+def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig, prev: pd.DataFrame | None = None,
+                 scene: SceneInfo | None = None) -> TapResult:
+    """Find and refine every bead of one (Z, Y, X) stack.
+
+    Parameters
+    ----------
+    image : ndarray (Z, Y, X)
+        One tap, z index 0 lowest.
+    voxel_um, origin_um : tuple of 3 float
+        Grid geometry, micrometres.
+    radius_um : float
+        Nominal bead radius R = D/2, micrometres.
+    config : TrackConfig
+    prev : DataFrame, optional
+        Beads of the previous tap (columns of :data:`BEAD_COLUMNS`); enables the warm start.
+    scene : SceneInfo, optional
+        Container, floor and PSF found on an earlier tap.
+
+    Returns
+    -------
+    TapResult
+    """
+    img = np.asarray(image)
+    if img.ndim != 3:
+        raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tracking.section")
+    lo, hi = _grid(img.shape, origin_um, voxel_um)
+    cold = prev is None or not config.warm_start or len(prev) == 0
+    if scene is None:
+        scene = SceneInfo()
+        scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
+    inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
+              if scene.container is not None else None)
+    lv = fluid_levels(img, inside=inside)
+    norm = normalise(img, lv)
+    if scene.z_floor_um is None:
+        scene.z_floor_um = find_floor(norm, inside, voxel_um=voxel_um, origin_um=origin_um)
+    psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
+    sxy0, sz0 = effective_sigmas(psf or (voxel_um[0], voxel_um[2]), voxel_um)
+
+    if cold:
+        seeds, peak = seed_beads(norm, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
+                                 inside=inside, min_fraction=config.min_visible)
+        if len(seeds) == 0:
+            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene)
+        centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
+                                                 sigma_z_um=sz0, pad_um=3 * sxy0)
+        if psf is None:
+            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um)
+        scene.psf_sigma_um = tuple(psf)
+        res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
+                           n_sweeps=config.n_sweeps, n_iter=config.n_iter)
+        scene.noise = res.noise
+        keep = _plausible(res, radius_um, lo, hi)
+        df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
+        return TapResult(df, "cold", n_refit=len(seeds), scene=scene)
+
+    # ---- warm start: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained
+    psf, noise = scene.psf_sigma_um, scene.noise
+    c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
+    r0 = prev["r_um"].to_numpy(float)
+    n_slices = prev["n_slices"].to_numpy()
+    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise)
+    res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
+    n_refit = len(c0)
+
+    def judge(r):
+        moved = np.linalg.norm(r.centres - c0, axis=1)
+        med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
+        return _plausible(r, radius_um, lo, hi), r.rms > config.lost_chi * med, moved
+
+    plausible, misfit, moved = judge(res)
+    suspicious = ~plausible | misfit | (moved > 0.05 * radius_um)
+    if suspicious.any():
+        # refit the suspicious beads and their neighbours together (a moved bead misleads its neighbours' fits)
+        start = np.where(plausible[:, None], res.centres, c0)
+        start_r = np.where(plausible, res.radii, r0)
+        near = _around(start, suspicious, 2.5 * radius_um)
+        res2 = refine_stack(img, start, start_r, n_sweeps=config.n_sweeps, active=near, levels=res.levels, **kw)
+        _keep_frozen_stats(res2, res, near)
+        res = res2
+        n_refit += int(near.sum())
+        plausible, misfit, moved = judge(res)
+    ok = plausible & ~misfit & (moved < 0.5 * radius_um)
+    n_lost = int((~ok).sum())
+    res = _subset(res, ok)
+    n_slices = n_slices[ok]
+    # unexplained dark matter: dark in the image, not dark in the model of the kept beads
+    P = model_image(img.shape, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf)
+    seeds = _unexplained_seeds(norm, P, inside, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
+                               min_fraction=config.min_visible)
+    n_new = len(seeds)
+    if n_new:
+        sxy, sz = effective_sigmas(psf, voxel_um)
+        new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
+                                             sigma_z_um=sz, pad_um=3 * sxy)
+        centres = np.vstack([res.centres, new_c])
+        radii = np.concatenate([res.radii, new_r])
+        n_slices = np.concatenate([n_slices, new_ns])
+        lv_new = np.repeat(np.median(res.levels, axis=0, keepdims=True) if len(res.levels) else
+                           np.array([[np.percentile(img, 1), np.ptp(np.percentile(img, [1, 99])), 0, 0, 0]]), n_new, 0)
+        lv_new[:, 2:] = 0.0
+        focus = np.r_[np.zeros(len(res.centres), bool), np.ones(n_new, bool)]
+        near = _around(centres, focus, 2.5 * radius_um)
+        res3 = refine_stack(img, centres, radii, n_sweeps=config.n_sweeps, active=near,
+                            levels=np.vstack([res.levels, lv_new]), **kw)
+        _keep_frozen_stats(res3, _pad(res, n_new), near)
+        res = res3
+        n_refit += int(near.sum())
+        keep = _plausible(res, radius_um, lo, hi)
+        res, n_slices = _subset(res, keep), n_slices[keep]
+    df = _table(res, res.centres, res.radii, n_slices, lo, hi)
+    # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
+    skipped = 1.0 - n_new / max(len(df), 1)
+    return TapResult(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped, scene=scene)
+
+
+def _around(centres, focus, radius):
+    """Mask of the beads in ``focus`` and of every bead within ``radius`` of one."""
+    from scipy.spatial import cKDTree
+
+    near = np.asarray(focus, bool).copy()
+    if near.any():
+        tree = cKDTree(centres)
+        for hits in tree.query_ball_point(centres[near], radius):
+            near[hits] = True
+    return near
+
+
+def _pad(res, n):
+    from .refine import RefineResult
+
+    def grow(a, fill):
+        return np.concatenate([a, np.full((n,) + a.shape[1:], fill, a.dtype)])
+
+    return RefineResult(grow(res.centres, np.nan), grow(res.radii, np.nan), grow(res.sigma, np.nan),
+                        grow(res.levels, np.nan), grow(res.rms, np.nan), grow(res.nvox, 0), res.noise)
+
+
+def _keep_frozen_stats(new, old, active):
+    """Frozen beads of a partial refit keep the uncertainties and fit statistics of their last fit."""
+    frozen = ~np.asarray(active, bool)
+    new.sigma[frozen] = old.sigma[frozen]
+    new.rms[frozen] = old.rms[frozen]
+    new.nvox[frozen] = old.nvox[frozen]
+
+
+def _prev_levels(prev):
+    cols = ["level_a", "level_b0", "level_bz", "level_by", "level_bx"]
+    return prev[cols].to_numpy(float) if all(c in prev for c in cols) else None
+
+
+def _unexplained_seeds(norm, P, inside, *, voxel_um, origin_um, radius_um, min_fraction):
+    """Seeds in dark regions the model does not explain; the distance transform runs only on their bounding box."""
+    from scipy import ndimage as ndi
+
+    U = (norm < 0.5) & (P < 0.1)
+    if inside is not None:
+        U &= inside[None]
+    U = ndi.binary_opening(U, iterations=2)
+    bead_vox = (4 / 3) * math.pi * radius_um**3 / float(np.prod(voxel_um))
+    if U.sum() < 0.05 * bead_vox:
+        return np.zeros((0, 3))
+    idx = np.argwhere(U)
+    pad = np.ceil(1.2 * radius_um / np.asarray(voxel_um)).astype(int)
+    k0 = np.maximum(idx.min(0) - pad, 0)
+    k1 = np.minimum(idx.max(0) + pad + 1, norm.shape)
+    sl = tuple(slice(a, b) for a, b in zip(k0, k1))
+    sub = np.where(P[sl] < 0.5, norm[sl], 1.0).astype(np.float32)
+    org = tuple(o + k * v for o, k, v in zip(origin_um, k0, voxel_um))
+    seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=org, radius_um=radius_um,
+                          inside=None if inside is None else inside[sl[1:]], min_fraction=min_fraction)
+    return seeds
+
+
+def _subset(res, keep):
+    from .refine import RefineResult
+
+    return RefineResult(res.centres[keep], res.radii[keep], res.sigma[keep], res.levels[keep], res.rms[keep],
+                        res.nvox[keep])
+
+
+def _plausible(res, radius_um, lo, hi):
+    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume."""
+    c, r = res.centres, res.radii
+    finite = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (res.nvox > 0)
+    ok_r = (r > 0.75 * radius_um) & (r < 1.25 * radius_um)
+    near = np.all((c > lo - 0.5 * radius_um) & (c < hi + 0.5 * radius_um), axis=1)
+    return finite & ok_r & near

@@ -1,0 +1,379 @@
+"""The tracker end to end: :func:`track` a tap sequence into positions and a jump catalogue.
+
+Work is split into contiguous blocks of taps, one per worker; inside a block
+each tap starts from the previous one (warm start), the first tap of a block
+is cold.  Every finished tap is saved at once under ``DIR/parts/``, so an
+interrupted run resumes where it stopped.  Linking, drift and jumps run at the
+end on the small tables.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from acquisition._atomic import atomic_path, atomic_write_text
+from acquisition.errors import ParameterError, SequenceError
+
+from .config import TrackConfig
+from .jumps import JUMP_COLUMNS, find_jumps
+from .link import link_taps, register_shift
+from .locate import BEAD_COLUMNS, SceneInfo, locate_stack
+
+__all__ = ["track", "TrackResult", "POSITION_COLUMNS", "rerun_jumps"]
+
+POSITION_COLUMNS = ["tap", "particle", "x_um", "y_um", "z_um", "r_um", "sigma_x_um", "sigma_y_um", "sigma_z_um",
+                    "sigma_r_um", "n_slices", "edge", "visible", "chi", "frame", "x", "y", "z"]
+DEFAULT_DIAMETER_UM = 600.0
+
+
+@dataclass
+class TrackResult:
+    """Outputs of :func:`track`: linked positions, the jump catalogue and the run record."""
+
+    positions: pd.DataFrame
+    jumps: pd.DataFrame
+    run: dict
+    out: Path | None = None
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tapjump")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def _file_hashes(path: Path, limit: int = 64 * 2**20) -> dict:
+    """SHA-256 of the input files (files above ``limit`` bytes: of their size, first and last MiB)."""
+    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
+    out = {}
+    for f in files[:10000]:
+        h = hashlib.sha256()
+        size = f.stat().st_size
+        with open(f, "rb") as fh:
+            if size <= limit:
+                for block in iter(lambda: fh.read(2**20), b""):
+                    h.update(block)
+                kind = "sha256"
+            else:
+                h.update(str(size).encode())
+                h.update(fh.read(2**20))
+                fh.seek(-(2**20), os.SEEK_END)
+                h.update(fh.read(2**20))
+                kind = "sha256(size,head,tail)"
+        out[str(f.relative_to(path) if path.is_dir() else f.name)] = f"{kind}:{h.hexdigest()}"
+    return out
+
+
+def _check_geometry(seq, diameter_um):
+    if seq.is_section:
+        raise ParameterError("single-section sequences are not tracked yet (only (Z, Y, X) stacks); "
+                             "the section mode of the tracker issue is still open")
+    dz, dy, dx = seq.voxel_um
+    px = diameter_um / max(dy, dx)
+    if px < 6:
+        raise ParameterError(f"a bead of diameter {diameter_um:g} µm is only {px:.1f} voxels wide at "
+                             f"{dx:g} x {dy:g} µm voxels; the tracker needs at least 6: check --diameter-um "
+                             "and --voxel-um")
+    if diameter_um / dz < 2:
+        raise ParameterError(f"a bead of diameter {diameter_um:g} µm spans only {diameter_um / dz:.1f} slices at "
+                             f"dz = {dz:g} µm; the height fit needs at least 2 slices per bead")
+    extent = np.array(seq.shape) * np.array(seq.voxel_um)
+    if np.all(extent < 0.5 * diameter_um):
+        raise ParameterError(f"the imaged volume ({', '.join(f'{e:.0f}' for e in extent)} µm) is smaller than half a "
+                             f"bead of {diameter_um:g} µm: check --diameter-um and --voxel-um")
+
+
+def _part_path(parts: Path, tap: int) -> Path:
+    return parts / f"tap_{tap:06d}.parquet"
+
+
+def _scene_dict(scene: SceneInfo) -> dict:
+    return {"container": scene.container.to_dict() if scene.container else None, "z_floor_um": scene.z_floor_um,
+            "psf_sigma_um": list(scene.psf_sigma_um), "noise": list(scene.noise) if scene.noise else None}
+
+
+def _scene_from(info: dict) -> SceneInfo:
+    from .detect import Container
+
+    s = info.get("scene", {})
+    c = s.get("container")
+    return SceneInfo(container=Container(tuple(c["axis_yx_um"]), c["diameter_um"]) if c else None,
+                     z_floor_um=s.get("z_floor_um"), psf_sigma_um=tuple(s.get("psf_sigma_um", (0.0, 0.0))),
+                     noise=tuple(s["noise"]) if s.get("noise") else None)
+
+
+def _blocks(n: int, k: int) -> list[list[int]]:
+    k = max(1, min(k, n))
+    edges = np.linspace(0, n, k + 1).round().astype(int)
+    return [list(range(a, b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+
+
+def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = True, scheduler: str | None = None,
+          csv: bool = False, **open_kwargs) -> TrackResult:
+    """Track a confocal tap sequence: positions of every bead at every tap and the jump catalogue.
+
+    Parameters
+    ----------
+    seq : TapSequence or path-like
+        The sequence (opened with :func:`acquisition.open_sequence` if a path).
+    out : path-like, optional
+        Output folder: ``positions.parquet``, ``jumps.parquet``, ``run.json``
+        (and CSV copies with ``csv=True``); finished taps are kept in
+        ``parts/`` so a second call resumes.  Without ``out`` nothing is written
+        (and nothing can be resumed).
+    config : TrackConfig, optional
+    progress : bool
+        Show a progress bar (taps).
+    scheduler : str, optional
+        Address of a running dask scheduler; otherwise ``config.workers > 1``
+        starts a local cluster of processes.
+    csv : bool
+        Also write CSV copies of the tables.
+    **open_kwargs
+        Passed to :func:`acquisition.open_sequence` when ``seq`` is a path.
+
+    Returns
+    -------
+    TrackResult
+    """
+    import tempfile
+
+    from acquisition import open_sequence
+
+    config = config or TrackConfig()
+    if not hasattr(seq, "taps"):
+        seq = open_sequence(seq, **open_kwargs)
+    diameter = config.diameter_um or seq.diameter_um or DEFAULT_DIAMETER_UM
+    _check_geometry(seq, diameter)
+    radius = 0.5 * diameter
+    tmp_dir = None
+    if out is None:
+        tmp_dir = tempfile.TemporaryDirectory(prefix="tapjump-track-")
+        out_dir = Path(tmp_dir.name)
+    else:
+        out_dir = Path(out)
+    parts = out_dir / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    saved_cfg = out_dir / "parts" / "config.json"
+    if saved_cfg.exists() and json.loads(saved_cfg.read_text()) != config.to_dict():
+        raise ParameterError(f"{out_dir} holds finished taps tracked with other parameters "
+                             f"({saved_cfg}); use another --out or delete {parts} to start over")
+    atomic_write_text(saved_cfg, config.to_json())
+    n = len(seq)
+    t_start = time.perf_counter()
+    blocks = _blocks(n, config.workers if scheduler is None else max(config.workers, 2))
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, unit="tap", desc="track", initial=sum(_part_path(parts, int(t)).exists() for t in seq.taps))
+    try:
+        if len(blocks) == 1 and scheduler is None:
+            stats = _run_serial(seq, blocks[0], parts, config, radius, bar)
+        else:
+            stats = _run_dask(seq, blocks, parts, config, radius, bar, scheduler)
+    finally:
+        if bar is not None:
+            bar.close()
+    stats.sort(key=lambda s: s["tap"])
+    frames = [pd.read_parquet(_part_path(parts, s["tap"])) for s in stats]
+    beads = pd.concat([f for f in frames if len(f)], ignore_index=True) if any(len(f) for f in frames) else \
+        pd.DataFrame(columns=["tap"] + BEAD_COLUMNS)
+    shifts = pd.DataFrame([{k: s[k] for k in ("tap", "shift_z_um", "shift_y_um", "shift_x_um")} for s in stats])
+    positions = _positions(beads, seq, diameter, config, shifts)
+    jumps, reason = find_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
+                               jump_min_D=config.jump_min_D, layer_D=config.layer_D,
+                               cage_min_change=config.cage_min_change) if len(positions) else \
+        (pd.DataFrame(columns=JUMP_COLUMNS), "no beads found")
+    warm = [s for s in stats if s["mode"] == "warm"]
+    scene = stats[0]["scene"] if stats else {}
+    run = {
+        "software": {"name": "tapjump", "version": _version()},
+        "units": {"length": "um", "d_D": "bead diameters", "frame": "image index", "x,y,z": "voxels"},
+        "input": {"path": str(seq.path), "format": seq.meta.source, "n_taps": n, "shape": list(seq.shape),
+                  "voxel_um": list(seq.voxel_um), "origin_um": list(seq.origin_um),
+                  "hashes": _file_hashes(Path(seq.path))},
+        "diameter_um": diameter,
+        "config": config.to_dict(),
+        "scene": {"container": scene.get("container"), "z_floor_um": scene.get("z_floor_um"),
+                  "psf_sigma_um": scene.get("psf_sigma_um"), "noise_adu2": scene.get("noise")},
+        "taps": stats,
+        "summary": {"n_positions": int(len(positions)), "n_particles": int(positions["particle"].nunique())
+                    if len(positions) else 0, "n_jumps": int(len(jumps)), "empty_catalogue_reason": reason,
+                    "warm_taps": len(warm), "mean_skipped_fraction_warm": float(np.mean([s["skipped_fraction"]
+                                                                                        for s in warm])) if warm else 0.0,
+                    "seconds": time.perf_counter() - t_start},
+        "jump_threshold_D": 0.25,
+    }
+    if out is not None:
+        _write_outputs(out_dir, positions, jumps, run, csv)
+    if tmp_dir is not None:
+        tmp_dir.cleanup()
+    return TrackResult(positions, jumps, run, None if out is None else out_dir)
+
+
+def _run_serial(seq, indices, parts, config, radius, bar):
+    """One block in this process, the bar moving per tap."""
+    done_before = {i for i in indices if _part_path(parts, int(seq.taps[i])).exists()}
+    runner = _BlockRunner(seq, parts, config, radius)
+    stats = []
+    for i in indices:
+        stats.append(runner.step(i))
+        if bar is not None and i not in done_before:
+            bar.update(1)
+    return stats
+
+
+class _BlockRunner:
+    """Locates taps in order, carrying the previous beads, image and scene from tap to tap (warm start)."""
+
+    def __init__(self, seq, parts, config, radius):
+        self.seq, self.parts, self.config, self.radius = seq, parts, config, radius
+        self.prev = None
+        self.prev_norm = None
+        self.prev_index = None
+        self.scene = None if config.psf_sigma_um is None else SceneInfo(psf_sigma_um=tuple(config.psf_sigma_um))
+        self.scene_ready = False
+
+    def step(self, i):
+        seq = self.seq
+        tap = int(seq.taps[i])
+        part = _part_path(self.parts, tap)
+        if part.exists():
+            self.prev = pd.read_parquet(part).drop(columns=["tap"])
+            info = json.loads(part.with_suffix(".json").read_text())
+            if not self.scene_ready:
+                self.scene, self.scene_ready = _scene_from(info), True
+            self.prev_norm, self.prev_index = None, i
+            return info
+        from .detect import fluid_levels, normalise
+
+        t0 = time.perf_counter()
+        img = seq[i]
+        norm = normalise(img, fluid_levels(img))
+        shift = np.zeros(3)
+        use_prev = self.prev
+        if self.prev is not None and self.config.warm_start:
+            if self.prev_norm is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
+                pimg = seq[self.prev_index]
+                self.prev_norm = normalise(pimg, fluid_levels(pimg))
+            shift = register_shift(self.prev_norm, norm, seq.voxel_um)
+            # the stage moved: carry the previous beads along (sub-voxel shifts are left to the warm fit)
+            if np.any(np.abs(shift) > 0.5 * np.asarray(seq.voxel_um)):
+                use_prev = self.prev.copy()
+                use_prev[["z_um", "y_um", "x_um"]] += shift
+        res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
+                           config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None)
+        self.scene, self.scene_ready = res.scene, True
+        beads = res.beads.copy()
+        beads.insert(0, "tap", tap)
+        info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit,
+                "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
+                "shift_z_um": float(shift[0]), "shift_y_um": float(shift[1]), "shift_x_um": float(shift[2]),
+                "seconds": time.perf_counter() - t0, "scene": _scene_dict(res.scene)}
+        with atomic_path(part) as tmp:
+            beads.to_parquet(tmp, index=False)
+        atomic_write_text(part.with_suffix(".json"), json.dumps(info))
+        self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
+        return info
+
+
+def _block_task(seq, indices, parts, config, radius):
+    runner = _BlockRunner(seq, Path(parts), config, radius)
+    return [runner.step(i) for i in indices]
+
+
+def _run_dask(seq, blocks, parts, config, radius, bar, scheduler):
+    from dask.distributed import Client, LocalCluster
+
+    if scheduler:
+        client = Client(scheduler)
+        cluster = None
+    else:
+        cluster = LocalCluster(n_workers=len(blocks), threads_per_worker=1, processes=True,
+                               dashboard_address=None)
+        client = Client(cluster)
+    try:
+        futures = [client.submit(_block_task, seq, b, str(parts), config, radius, pure=False) for b in blocks]
+        counted = {int(seq.taps[i]) for b in blocks for i in b if _part_path(parts, int(seq.taps[i])).exists()}
+        stats = []
+        pending = set(futures)
+        while pending:
+            done = {f for f in pending if f.done()}
+            for f in done:
+                stats += f.result()
+            pending -= done
+            if bar is not None:
+                now = {int(t) for t in seq.taps if _part_path(parts, int(t)).exists()}
+                bar.update(len(now - counted))
+                counted |= now
+            if pending:
+                time.sleep(0.2)
+        return stats
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _positions(beads, seq, diameter, config, shifts):
+    cols = POSITION_COLUMNS
+    if len(beads) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    linked = link_taps(beads, diameter_um=diameter, search_range_D=config.search_range_D, memory=config.memory,
+                       shifts=shifts)
+    oz, oy, ox = seq.origin_um
+    dz, dy, dx = seq.voxel_um
+    linked["x"] = (linked["x_um"] - ox) / dx
+    linked["y"] = (linked["y_um"] - oy) / dy
+    linked["z"] = (linked["z_um"] - oz) / dz
+    extra = [c for c in linked.columns if c not in cols]
+    return linked[cols + extra].sort_values(["tap", "particle"]).reset_index(drop=True)
+
+
+def _write_outputs(out_dir: Path, positions, jumps, run, csv):
+    with atomic_path(out_dir / "positions.parquet") as tmp:
+        positions.to_parquet(tmp, index=False)
+    with atomic_path(out_dir / "jumps.parquet") as tmp:
+        jumps.to_parquet(tmp, index=False)
+    if csv:
+        with atomic_path(out_dir / "positions.csv") as tmp:
+            positions.to_csv(tmp, index=False)
+    with atomic_path(out_dir / "jumps.csv") as tmp:
+        jumps.to_csv(tmp, index=False)
+    atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2, default=float) + "\n")
+
+
+def rerun_jumps(out_dir, *, jump_ratio=None, jump_min_D=None, cage_min_change=None, csv=False) -> pd.DataFrame:
+    """Re-run the jump stage on a tracked folder with new thresholds; rewrites jumps.* and run.json."""
+    out_dir = Path(out_dir)
+    pos_path, run_path = out_dir / "positions.parquet", out_dir / "run.json"
+    if not pos_path.exists() or not run_path.exists():
+        raise SequenceError(out_dir, "no positions.parquet/run.json here", "run tapjump track SEQ --out DIR first")
+    run = json.loads(run_path.read_text())
+    cfg = TrackConfig.from_dict(run["config"])
+    cfg = cfg.replace(**{k: v for k, v in dict(jump_ratio=jump_ratio, jump_min_D=jump_min_D,
+                                                cage_min_change=cage_min_change).items() if v is not None})
+    positions = pd.read_parquet(pos_path)
+    jumps, reason = find_jumps(positions, diameter_um=run["diameter_um"], jump_ratio=cfg.jump_ratio,
+                               jump_min_D=cfg.jump_min_D, layer_D=cfg.layer_D, cage_min_change=cfg.cage_min_change)
+    run["config"] = cfg.to_dict()
+    run["summary"]["n_jumps"] = int(len(jumps))
+    run["summary"]["empty_catalogue_reason"] = reason
+    with atomic_path(out_dir / "jumps.parquet") as tmp:
+        jumps.to_parquet(tmp, index=False)
+    with atomic_path(out_dir / "jumps.csv") as tmp:
+        jumps.to_csv(tmp, index=False)
+    atomic_write_text(run_path, json.dumps(run, indent=2, default=float) + "\n")
+    return jumps
