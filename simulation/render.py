@@ -113,6 +113,12 @@ class RenderParams:
         Gaussian PSF standard deviations, micrometres (0: no blur on that axis).
     psf_truncate : float
         PSF support, in standard deviations.
+    psf_na : float or None
+        When set, the PSF widths come from the optics instead
+        (:func:`psf_sigmas_from_optics` with ``psf_wavelength_um``,
+        ``psf_pinhole_au`` and ``psf_n_medium``).
+    psf_wavelength_um, psf_pinhole_au, psf_n_medium : float
+        Emission wavelength (um), pinhole (Airy units), medium index.
     bead_level : float
         Fluorescence inside beads and in the wall glass, in fluid units (C).
     background : float
@@ -177,6 +183,10 @@ class RenderParams:
     psf_sigma_xy_um: float = 0.0
     psf_sigma_z_um: float = 0.0
     psf_truncate: float = 4.0
+    psf_na: float | None = None
+    psf_wavelength_um: float = 0.55
+    psf_pinhole_au: float = 1.0
+    psf_n_medium: float = 1.52
     bead_level: float = 0.0
     background: float = 0.0
     attenuation_length_um: float | None = None
@@ -304,6 +314,8 @@ class RenderParams:
                                  "the section preset uses 0.4 and 0.6")
         if self.attenuation_length_um is not None:
             pos("attenuation_length_um")
+        if self.psf_na is not None:
+            self.psf_sigmas_um  # validates the optics
         if self.container_diameter_um is not None:
             pos("container_diameter_um")
         if self.dtype not in _DTYPES:
@@ -318,6 +330,14 @@ class RenderParams:
     def radius_um(self) -> float:
         """Bead radius D/2, micrometres."""
         return 0.5 * self.diameter_um
+
+    @property
+    def psf_sigmas_um(self) -> tuple[float, float]:
+        """(sigma_xy, sigma_z) of the PSF in micrometres (from the optics when ``psf_na`` is set)."""
+        if self.psf_na is not None:
+            return psf_sigmas_from_optics(self.psf_na, self.psf_wavelength_um, pinhole_au=self.psf_pinhole_au,
+                                          n_medium=self.psf_n_medium)
+        return self.psf_sigma_xy_um, self.psf_sigma_z_um
 
     @property
     def vmax(self) -> float:
@@ -554,14 +574,27 @@ def render_coverage(centres_zyx, radii_um, shape, origin_um, voxel_um, *, quadra
 
     Notes
     -----
-    Error bound: the disc-rectangle area is closed-form, so the x-y part is
-    exact to rounding.  Along z the cross-section summed over a slice is the
-    quadratic pi (R^2 - (z - z_c)^2), integrated exactly by any Gauss-Legendre
-    rule with >= 2 nodes between the slab faces clipped to the sphere: every
-    slice's dark volume is exact to float32 rounding (~1e-7 relative).  A
-    single voxel's value carries the quadrature error of its own area
-    function; with the default 4 nodes the largest per-voxel error measured
-    against 64 nodes is below 2e-3 of a voxel (tests/render).
+    Error bound.  The area of a disc inside a rectangle is closed-form, so
+    each horizontal cross-section is exact to rounding.  Along z, the area of
+    a pixel's cross-section A(z) is smooth except where the circle touches an
+    edge of the pixel or passes one of its corners; the slab (clipped to the
+    sphere) is split at those heights and each piece is integrated with a
+    ``quadrature``-node Gauss-Legendre rule.  Largest per-voxel error in the
+    covered fraction, measured against 32 nodes over random sphere offsets
+    (R = 300 um, pixel 12 um; tests/render pins the q = 4 case at 1e-5):
+
+    ======  ===========  ===========  ===========  ===========
+    q       dz = 1 um    dz = 12 um   dz = 24 um   dz = 48 um
+    ======  ===========  ===========  ===========  ===========
+    2       6.5e-4       3.9e-5       2.2e-4       1.5e-3
+    3       7.7e-5       6.5e-6       3.2e-6       1.5e-5
+    4       3.1e-5       2.7e-6       1.3e-6       6.6e-7
+    ======  ===========  ===========  ===========  ===========
+
+    The dark volume of a whole slice is exact to ~1e-8 relative for any q
+    (float32 storage limits the image itself to ~1e-7).  Presets: ideal 4,
+    section 3, realistic and lowsnr 2 (2.2e-4 of a voxel is 0.04 ADU there,
+    far below the shot noise).
     """
     from . import _render_kernels as K
 
@@ -655,9 +688,10 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
     per = 2 * math.pi / params.lateral_period_um
     lat_y = np.cos(per * (origin[1] + spacing[1] * np.arange(ny)) + params.lateral_phase[0]).astype(np.float32)
     lat_x = np.cos(per * (origin[2] + spacing[2] * np.arange(nx)) + params.lateral_phase[1]).astype(np.float32)
-    kx = gaussian_kernel(params.psf_sigma_xy_um / spacing[2], params.psf_truncate)
-    ky = gaussian_kernel(params.psf_sigma_xy_um / spacing[1], params.psf_truncate)
-    kz = gaussian_kernel(params.psf_sigma_z_um / spacing[0], params.psf_truncate)
+    sxy, sz = params.psf_sigmas_um
+    kx = gaussian_kernel(sxy / spacing[2], params.psf_truncate)
+    ky = gaussian_kernel(sxy / spacing[1], params.psf_truncate)
+    kz = gaussian_kernel(sz / spacing[0], params.psf_truncate)
     K.shade_and_blur_x(P, G, illum_z.astype(np.float32), lat_y, lat_x, np.float32(params.lateral_amplitude),
                        np.float32(params.bead_level), kx)
     if len(ky) > 1:
@@ -692,7 +726,8 @@ def _image_grid(params: RenderParams, window: Window):
     else:
         (_, ny, nx), (_, oy, ox) = Window(window.x_um, window.y_um, (0.0, 1.0)).grid((1.0, dy, dx))
         step = params.section_step_um
-        half = int(math.ceil(params.psf_truncate * params.psf_sigma_z_um / step)) if params.psf_sigma_z_um > 0 else 0
+        sz = params.psf_sigmas_um[1]
+        half = int(math.ceil(params.psf_truncate * sz / step)) if sz > 0 else 0
         shape = (2 * half + 1, ny, nx)
         origin = (params.section_z_um - half * step, oy, ox)
         spacing = (step, dy, dx)

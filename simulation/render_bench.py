@@ -150,8 +150,8 @@ def reference_render(centres, radii, params, window, *, seed=0):
                                                   np.cos(per * xx + params.lateral_phase[1]))
     S = (iz[:, None, None] * lat[None]).astype(np.float32) * (1 - (1 - params.bead_level) * P)
     del P
-    sig = (params.psf_sigma_z_um / spacing[0], params.psf_sigma_xy_um / spacing[1],
-           params.psf_sigma_xy_um / spacing[2])
+    sxy, sz = params.psf_sigmas_um
+    sig = (sz / spacing[0], sxy / spacing[1], sxy / spacing[2])
     if any(s > 0 for s in sig):
         S = ndimage.gaussian_filter(S, sig, mode="reflect", truncate=params.psf_truncate)
     lam = params.photons * (S + params.background)

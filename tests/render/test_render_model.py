@@ -161,3 +161,16 @@ def test_section_cue_lower_bead_bright_centre_upper_black():
     # with the preset's PSF the centre still shows 40 % of the fluid level
     blurred = render_image(c, [300.0, 300.0], p.replace(psf_sigma_xy_um=6.0, psf_sigma_z_um=12.0), w)
     assert blurred[75, 67] == pytest.approx(0.4, abs=0.01)
+
+
+def test_psf_from_optics_parameters_drive_the_blur(beads):
+    c, r = beads
+    p = RenderParams.preset("ideal", psf_na=0.05, psf_wavelength_um=0.6, psf_pinhole_au=0.2, psf_n_medium=1.5)
+    sxy, sz = p.psf_sigmas_um
+    assert (sxy, sz) == pytest.approx(psf_sigmas_from_optics(0.05, 0.6, pinhole_au=0.2, n_medium=1.5))
+    same = p.replace(psf_na=None, psf_sigma_xy_um=sxy, psf_sigma_z_um=sz)
+    assert render_image(c, r, p, WIN).tobytes() == render_image(c, r, same, WIN).tobytes()
+    from acquisition.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="na"):
+        RenderParams.preset("ideal", psf_na=2.0)
