@@ -17,6 +17,14 @@ def _track(args) -> int:
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
                       warm_start=not args.cold)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
+    if args.plot and len(res.positions):
+        from .plots import overlay_slices
+
+        t0 = int(res.positions.tap.min())
+        png = overlay_slices(seq[seq.index_of(t0)], res.positions[res.positions.tap == t0], voxel_um=seq.voxel_um,
+                             origin_um=seq.origin_um, path=res.out / "detections.png",
+                             title=f"{seq.path.name}, tap {t0}: tapjump detections")
+        print(f"drew the detections of tap {t0} over its slices: {png}")
     s = res.run["summary"]
     print(f"{s['n_positions']} positions of {s['n_particles']} beads over {len(seq)} taps; {s['n_jumps']} jumps"
           + (f" ({s['empty_catalogue_reason']})" if s["empty_catalogue_reason"] else ""))
@@ -59,6 +67,7 @@ def register(sub) -> None:
                    help="Gaussian PSF widths sigma_z,sigma_xy in µm (default: fitted on the first tap)")
     p.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
     p.add_argument("--csv", action="store_true", help="also write positions.csv")
+    p.add_argument("--plot", action="store_true", help="draw the first tap's detections over its slices (detections.png)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_track)
 

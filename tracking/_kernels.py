@@ -8,7 +8,7 @@ Image model (physical micrometres, image frame)::
 
 with t = (v - c_ref) / R_ref, the fluid level's linear change across the bead
 (depth attenuation, bleaching, lateral illumination).  Voxels are weighted by
-1 / (v0 + v1 f), f the model's fluid fraction (Poisson plus read noise).
+1 / (v0 + v1 (I_model - a)): read noise plus Poisson noise growing with the signal.
 
 ``m`` is the dark fraction of a ball of radius R convolved with an isotropic
 Gaussian of width sigma, evaluated with the width sigma_n the anisotropic PSF has
@@ -154,8 +154,8 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid
                     res = image[kk, jj, ii] - model
-                    fw = fluid if fluid > 0.0 else 0.0
-                    wgt = 1.0 / (v0 + v1 * (fw if fw < 1.0 else 1.0))
+                    above = bz * fluid  # signal above the dark level (ADU): Poisson variance grows with it
+                    wgt = 1.0 / (v0 + v1 * (above if above > 0.0 else 0.0))
                     cost += wgt * res * res
                     nvox += 1
                     # Jacobian of the model

@@ -31,6 +31,13 @@ class Levels:
 def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0) -> Levels:
     """Dark (bead) and fluid levels per slice from robust percentiles.
 
+    The fluid level is each slice's high percentile.  The dark level of real
+    data rises with the illumination (out-of-focus light reaches the bead
+    interiors), so it is modelled as ``dark = alpha + beta * fluid`` and
+    fitted over the slices that show both beads and fluid; slices without
+    beads (above the packing, below the floor) take the fitted line instead of
+    their own, noise-dominated, low percentile.
+
     Parameters
     ----------
     image : ndarray (Z, Y, X) or (Y, X)
@@ -41,9 +48,16 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
     dark = np.array([np.percentile(sel(sl), dark_pct) for sl in img], np.float64)
     fluid = np.array([np.percentile(sel(sl), fluid_pct) for sl in img], np.float64)
-    # the dark level is the same everywhere (detector offset, background); take its median
-    dark[:] = np.median(dark)
-    return Levels(dark, np.maximum(fluid, dark + 1e-6))
+    contrast = fluid - dark
+    good = contrast > 0.5 * contrast.max()
+    if good.sum() >= 3 and np.ptp(fluid[good]) > 0.05 * np.median(fluid[good]):
+        beta, alpha = np.polyfit(fluid[good], dark[good], 1)
+        beta = float(np.clip(beta, 0.0, 0.9))
+        alpha = float(np.median(dark[good] - beta * fluid[good]))
+        dark = alpha + beta * fluid
+    else:
+        dark[:] = np.median(dark[good]) if good.any() else np.median(dark)
+    return Levels(dark, np.maximum(fluid, dark + 1e-6 * max(1.0, float(np.abs(fluid).max()))))
 
 
 def normalise(image, levels: Levels) -> np.ndarray:

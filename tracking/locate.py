@@ -35,7 +35,7 @@ class SceneInfo:
     container: Container | None = None
     z_floor_um: float | None = None
     psf_sigma_um: tuple[float, float] = (0.0, 0.0)
-    noise: tuple[float, float] | None = None   # voxel variance v0 + v1 f, ADU^2
+    noise: tuple[float, float] | None = None   # voxel variance v0 + v1 (I - dark), ADU^2
 
 
 @dataclass
@@ -85,11 +85,12 @@ def _table(res, centres, radii, n_slices, lo, hi):
     return df
 
 
-def estimate_psf(image, centres, radii, *, voxel_um, origin_um, start=(None, None), n_beads: int = 8):
+def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(None, None), n_beads: int = 8):
     """Fit the Gaussian PSF widths (sigma_z, sigma_xy) in µm on the best-visible beads of one stack.
 
-    Minimises the summed residual of single-bead refinements over the two widths
-    (Nelder-Mead in log space); each evaluation refits centres, radii and levels.
+    Minimises the summed weighted residual (fixed noise model, so the costs
+    compare) of the beads' refinements over the two widths (Nelder-Mead in log
+    space); each evaluation refits centres, radii and levels.
     """
     from scipy.optimize import minimize
 
@@ -101,10 +102,12 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, start=(None, Non
     def cost(logs):
         sz, sxy = np.exp(logs)
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
-                           n_sweeps=1, n_iter=4)
+                           n_sweeps=1, n_iter=4, noise=noise)
         return float(np.nansum(res.rms**2 * res.nvox))
 
-    opt = minimize(cost, x0, method="Nelder-Mead", options={"xatol": 0.02, "fatol": 1e-4, "maxiter": 60})
+    simplex = np.array([x0, x0 + [0.4, 0.0], x0 + [0.0, 0.4]])  # +-50 % steps: the default is tiny at log(1) = 0
+    opt = minimize(cost, x0, method="Nelder-Mead",
+                   options={"xatol": 0.02, "fatol": 1e-5, "maxiter": 60, "initial_simplex": simplex})
     sz, sxy = np.exp(opt.x)
     return float(sz), float(sxy)
 
@@ -143,6 +146,10 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
               if scene.container is not None else None)
     lv = fluid_levels(img, inside=inside)
     norm = normalise(img, lv)
+    if scene.noise is None:
+        from .refine import image_noise
+
+        scene.noise = image_noise(img, lv.dark)
     if scene.z_floor_um is None:
         scene.z_floor_um = find_floor(norm, inside, voxel_um=voxel_um, origin_um=origin_um)
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
@@ -156,11 +163,10 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
                                                  sigma_z_um=sz0, pad_um=3 * sxy0)
         if psf is None:
-            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um)
+            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise)
         scene.psf_sigma_um = tuple(psf)
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
-                           n_sweeps=config.n_sweeps, n_iter=config.n_iter)
-        scene.noise = res.noise
+                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise)
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         return TapResult(df, "cold", n_refit=len(seeds), scene=scene)

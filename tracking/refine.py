@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "model_image"]
+__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "model_image", "image_noise"]
 
 
 def effective_sigmas(psf_sigma_um, voxel_um) -> tuple[float, float]:
@@ -96,22 +96,65 @@ def _initial_levels(image, centres, radii, origin, voxel):
     return levels
 
 
-def noise_model(image, centres, radii, levels, *, voxel_um, origin_um, psf_sigma_um):
-    """Voxel variance v0 + v1 f against the model's fluid fraction f, fitted to the residuals (ADU^2)."""
-    P = model_image(image.shape, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf_sigma_um)
-    f = np.clip(1.0 - P, 0.0, 1.0)
-    a = float(np.median(levels[:, 0]))
-    b = float(np.median(levels[:, 1]))
-    res2 = (image - (a + b * f)) ** 2
-    # use only voxels where the model is sure (bead interior, open fluid): edges carry model error
-    sure = (f < 0.02) | (f > 0.98)
-    lo, hi = sure & (f < 0.5), sure & (f >= 0.5)
-    if lo.sum() < 50 or hi.sum() < 50:
-        v = float(np.median(res2)) + 1e-12
-        return v, 0.0
-    v0 = float(np.median(res2[lo]) / 0.4549)  # median of chi2(1) = 0.4549
-    v1 = max(float(np.median(res2[hi]) / 0.4549) - v0, 0.0)
-    return max(v0, 1e-12), v1
+def image_noise(image, dark=None) -> tuple[float, float]:
+    """Voxel noise variance ``v0 + v1 (I - dark)`` (ADU^2) measured on the image itself.
+
+    The residual of each voxel against the mean of its 2 (sections: 4) or 6
+    face neighbours, in locally flat regions (bead interiors and open fluid,
+    where the blurred image has no curvature), has variance 7/6 (5/4) of the
+    voxel noise; a robust (MAD) variance is taken in bins of intensity and a
+    line fitted through them.
+
+    Parameters
+    ----------
+    image : ndarray (Z, Y, X) or (Y, X)
+    dark : ndarray (Z,) or float, optional
+        Dark level per slice (ADU); default the 1st percentile of the image.
+    """
+    img = np.asarray(image, np.float64)
+    if img.ndim == 2:
+        img = img[None]
+    nz = img.shape[0]
+    if dark is None:
+        dark = np.full(nz, np.percentile(img, 1.0))
+    dark = np.broadcast_to(np.asarray(dark, float), (nz,))
+    core = img[:, 1:-1, 1:-1] if nz < 3 else img[1:-1, 1:-1, 1:-1]
+    if nz < 3:
+        nb = (img[:, :-2, 1:-1] + img[:, 2:, 1:-1] + img[:, 1:-1, :-2] + img[:, 1:-1, 2:]) / 4.0
+        factor, dk = 1.25, dark[:, None, None]
+    else:
+        nb = (img[:-2, 1:-1, 1:-1] + img[2:, 1:-1, 1:-1] + img[1:-1, :-2, 1:-1] + img[1:-1, 2:, 1:-1]
+              + img[1:-1, 1:-1, :-2] + img[1:-1, 1:-1, 2:]) / 6.0
+        factor, dk = 7.0 / 6.0, dark[1:-1, None, None]
+    res = core - nb
+    level = nb - dk
+    # flat: the smoothed image barely changes there (no bead edge); judged against the image's contrast,
+    # not against the noise, so that noisy fluid and quiet bead interiors are both kept
+    from scipy.ndimage import gaussian_filter
+
+    sm = gaussian_filter(img, 1.5)
+    grad = np.sqrt(sum(g**2 for g in np.gradient(sm)[-2:])) if nz < 3 else np.sqrt(sum(g**2 for g in np.gradient(sm)))
+    contrast = float(np.percentile(img, 99) - np.percentile(img, 1)) or 1.0
+    flat_all = grad < 0.03 * contrast
+    flat = flat_all[:, 1:-1, 1:-1] if nz < 3 else flat_all[1:-1, 1:-1, 1:-1]
+    lv, rs = level[flat], res[flat]
+    if lv.size < 200:
+        v = float(np.median(res**2) / 0.4549 / factor)
+        return max(v, 1e-12), 0.0
+    edges = np.unique(np.percentile(lv, np.linspace(0, 100, 11)))
+    xs, ys = [], []
+    for lo_, hi_ in zip(edges[:-1], edges[1:]):
+        sel = (lv >= lo_) & (lv <= hi_)
+        if sel.sum() > 50:
+            mad = np.median(np.abs(rs[sel] - np.median(rs[sel])))
+            xs.append(float(np.median(lv[sel])))
+            ys.append(float((1.4826 * mad) ** 2 / factor))
+    if len(xs) < 2:
+        return max(ys[0] if ys else 1.0, 1e-12), 0.0
+    v1, v0 = np.polyfit(xs, ys, 1)
+    v1 = max(float(v1), 0.0)
+    v0 = max(float(np.median(np.array(ys) - v1 * np.array(xs))), 1e-6 * max(ys))
+    return v0, v1
 
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
@@ -144,8 +187,8 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     active : array of bool (N,), optional
         Beads to fit; the others are frozen obstacles (warm starts).
     noise : (v0, v1), optional
-        Voxel variance model v0 + v1 f in ADU^2 (f the model's fluid fraction);
-        estimated from the residuals after the first sweep if omitted.
+        Voxel variance model v0 + v1 (I - a) in ADU^2 (I - a the modelled signal
+        above the dark level); measured on the image (:func:`image_noise`) if omitted.
 
     Returns
     -------
@@ -166,7 +209,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     p = np.empty((n, K.NPAR))
     cov = np.zeros((n, K.NPAR, K.NPAR))
     stats = np.zeros((n, 4))
-    v0, v1 = (1.0, 0.0) if noise is None else (float(noise[0]), float(noise[1]))
+    v0, v1 = image_noise(img) if noise is None else (float(noise[0]), float(noise[1]))
     for sweep in range(max(1, n_sweeps)):
         pall = np.zeros(img.shape, np.float64)
         K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
@@ -175,9 +218,6 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])
-        if sweep == 0 and n_sweeps > 1 and noise is None:
-            v0, v1 = noise_model(img, centres, radii, lv, voxel_um=voxel_um, origin_um=origin_um,
-                                 psf_sigma_um=psf_sigma_um)
     var = np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :4], 0.0, None)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan))  # in noise sd
