@@ -193,8 +193,11 @@ def bead_coverage(P, centres, radii, slab_start, slab_beads, origin, spacing,
 
     Notes
     -----
-    The volume of a sphere inside a voxel is the z-integral of the exact
-    disc-rectangle area, split at its break points (:func:`voxel_integral`).
+    The volume of a sphere inside a voxel is the integral of the exact
+    disc-rectangle area of its cross-sections, split at its break points
+    (:func:`voxel_integral`), taken along the axis most parallel to the
+    sphere's surface at the voxel (z on the flanks, x or y near the poles),
+    which keeps the number of pieces small.
     Voxels wholly inside a bead are set without any integral; voxels wholly
     outside are skipped.
     """
@@ -242,7 +245,17 @@ def bead_coverage(P, centres, radii, slab_start, slab_beads, origin, spacing,
                     if max(-x0, x1) <= xin:
                         P[k, j, i] += 1.0
                         continue
-                    vol = voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk)
+                    # integrate along the axis most parallel to the surface here (fewest break
+                    # points); the sphere is symmetric, so only the roles of the axes change
+                    sx = abs(x0 + 0.5 * dx) * dx / min(dy, dz)
+                    sy = abs(y0 + 0.5 * dy) * dy / min(dx, dz)
+                    sz = abs(0.5 * (z0 + z1) - zc) * dz / min(dx, dy)
+                    if sz <= sx and sz <= sy:
+                        vol = voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk)
+                    elif sx <= sy:
+                        vol = voxel_integral(y0, y1, za, zb, max(x0, -R), min(x1, R), R, gl_nodes, gl_weights, brk)
+                    else:
+                        vol = voxel_integral(x0, x1, za, zb, max(y0, -R), min(y1, R), R, gl_nodes, gl_weights, brk)
                     P[k, j, i] += vol * inv_vol
         if cue_level != 0.0:
             for m in range(slab_start[k], slab_start[k + 1]):

@@ -579,22 +579,25 @@ def render_coverage(centres_zyx, radii_um, shape, origin_um, voxel_um, *, quadra
     a pixel's cross-section A(z) is smooth except where the circle touches an
     edge of the pixel or passes one of its corners; the slab (clipped to the
     sphere) is split at those heights and each piece is integrated with a
-    ``quadrature``-node Gauss-Legendre rule.  Largest per-voxel error in the
-    covered fraction, measured against 32 nodes over random sphere offsets
-    (R = 300 um, pixel 12 um; tests/render pins the q = 4 case at 1e-5):
+    ``quadrature``-node Gauss-Legendre rule, along z on the flanks of a
+    sphere and along x or y near its poles (the axis most parallel to the
+    surface, which needs the fewest pieces).  Largest per-voxel error in the
+    covered fraction, against 10 nodes, 25 spheres at random sub-voxel
+    offsets (R = 300 um, pixel 12 um x 12 um):
 
     ======  ===========  ===========  ===========  ===========
     q       dz = 1 um    dz = 12 um   dz = 24 um   dz = 48 um
     ======  ===========  ===========  ===========  ===========
-    2       6.5e-4       3.9e-5       2.2e-4       1.5e-3
-    3       7.7e-5       6.5e-6       3.2e-6       1.5e-5
-    4       3.1e-5       2.7e-6       1.3e-6       6.6e-7
+    2       7.1e-4       6.3e-5       4.4e-4       2.0e-3
+    3       1.0e-4       5.6e-6       3.0e-5       4.4e-5
+    4       2.9e-5       1.1e-6       5.4e-6       1.1e-5
     ======  ===========  ===========  ===========  ===========
 
-    The dark volume of a whole slice is exact to ~1e-8 relative for any q
-    (float32 storage limits the image itself to ~1e-7).  Presets: ideal 4,
-    section 3, realistic and lowsnr 2 (2.2e-4 of a voxel is 0.04 ADU there,
-    far below the shot noise).
+    Summed over a slice or a whole sphere the errors cancel: the dark volume
+    matches the analytic slab volume to ~1e-7 relative (float32 storage
+    limits the image itself to ~1e-7; tests/render asserts 1e-3 and 1e-5).  Presets: ideal 4,
+    section 3, realistic and lowsnr 2 (4.4e-4 of a voxel is under 0.1 ADU
+    there, far below the shot noise of ~20 ADU).
     """
     from . import _render_kernels as K
 
