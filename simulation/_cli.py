@@ -47,6 +47,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="relative random perturbation of each move (default 0)")
     p.add_argument("--inhibit-jumps", action="store_true", help="apply the PRL's jump inhibition")
     p.add_argument("--max-sweeps", type=int, default=5000, help="sweep cap per tap (default 5000)")
+    p.add_argument("--skin", type=float, default=None,
+                   help="Verlet-list skin in R (default 0.6; 0 = cell lists only)")
     p.add_argument("--gas-phi", type=float, default=0.10,
                    help="packing fraction of the initial random gas (default 0.10)")
     p.add_argument("--save-every", type=int, default=1, help="store positions every k taps (default 1)")
@@ -85,6 +87,8 @@ def _config_from_args(args, eps: float, seed: int):
         kw["step"] = args.step
     if args.noise is not None:
         kw["noise"] = args.noise
+    if args.skin is not None:
+        kw["skin"] = args.skin
     return SimConfig(**kw)
 
 

@@ -246,8 +246,52 @@ def descent_direction(nrm, m, out, act):
 
 
 @njit(cache=True)
+def build_verlet(pos, L, rv, maxn):
+    """Verlet lists: the spheres within ``rv`` of each sphere (minimum image), in rows of ``nbr``.
+
+    Returns ``(nbr, cnt, ok)``; ``ok`` is False if some sphere has more than
+    ``maxn`` neighbours (the lists are then incomplete and must not be used).
+    """
+    n = pos.shape[0]
+    nc = int(L / rv)
+    cs = L / nc
+    start, items, cell_of, nz = build_cells(pos, L, nc, cs, 1 << 40)
+    nbr = np.empty((n, maxn), np.int64)
+    cnt = np.zeros(n, np.int64)
+    cand = np.empty(maxn + 1, np.int64)
+    ok = True
+    rv2 = rv * rv
+    for i in range(n):
+        m = _gather(i, pos, L, nc, nz, start, items, cell_of, rv2, cand, maxn + 1)
+        if m > maxn:
+            ok = False
+            m = maxn
+        for q in range(m):
+            nbr[i, q] = cand[q]
+        cnt[i] = m
+    return nbr, cnt, ok
+
+
+@njit(cache=True)
+def _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, maxc):
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    m = 0
+    for q in range(cnt[i]):
+        k = nbr[i, q]
+        dx = _wrap_d(xi - pos[k, 0], L)
+        dy = _wrap_d(yi - pos[k, 1], L)
+        dz = zi - pos[k, 2]
+        if dx * dx + dy * dy + dz * dz < rcut2 and m < maxc:
+            cand[m] = k
+            m += 1
+    return m
+
+
+@njit(cache=True)
 def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
-           pre, dstar, wake_all=False):
+           pre, dstar, wake_all=False, skin=0.0):
     """Nonsequential steric redeposition until every sphere is supported.
 
     Parameters
@@ -286,6 +330,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     wake_all : bool
         Wake every sphere within reach of a sphere that moved, instead of only
         its contacts (slower; the same result unless a sphere is stuck).
+    skin : float
+        > 0: find neighbours from Verlet lists of radius (reach + skin),
+        rebuilt when a sphere may have moved skin / 2 since the last build;
+        0: from the cell list (27 cells).  Both give the same candidates; only
+        their order differs, which can matter only when one move overlaps two
+        spheres at once.
 
     The call ends after a sweep in which nobody moved *and* every sphere was
     checked (if the last sweep skipped stable spheres, one more full sweep
@@ -320,6 +370,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     n_undone = 0
     sweeps = 0
     capped = False
+    use_verlet = skin > 0.0 and int(L / (rcut + skin)) >= 3
+    smax_b = 1.1 * smax + 1e-6
+    acc = np.zeros(n)
+    acc_max = np.inf
+    nbr = np.empty((1, 1), np.int64)
+    cnt = np.zeros(1, np.int64)
     while True:
         if sweeps >= max_sweeps:
             any_mobile = False
@@ -330,6 +386,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             capped = any_mobile
             break
         start, items, cell_of, nz = build_cells(pos, L, nc, cs, zmax_cells)
+        if use_verlet and acc_max + smax_b > 0.5 * skin:
+            nbr, cnt, okv = build_verlet(pos, L, rcut + skin, 64)
+            if not okv:
+                use_verlet = False
+            acc[:] = 0.0
+            acc_max = 0.0
         full = True
         for i in range(n):
             if mobile[i] == 0 and frozen[i] == 0:
@@ -347,7 +409,10 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             if zi <= 1.0 + 1e-12:
                 mobile[i] = 0  # on the floor: supported (no friction, gravity has no tangential part)
                 continue
-            m = _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc)
+            if use_verlet:
+                m = _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, maxc)
+            else:
+                m = _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc)
             nct = 0
             for q in range(m):
                 k = cand[q]
@@ -575,6 +640,9 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             pos[i, 1] = ny
             pos[i, 2] = nzp
             nmoved += 1
+            acc[i] += np.sqrt(mx * mx + my * my + mz * mz)
+            if acc[i] > acc_max:
+                acc_max = acc[i]
             if wake_all:
                 for q in range(m):
                     k = cand[q]

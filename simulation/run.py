@@ -155,7 +155,8 @@ def _read_checkpoint(path: Path, cfg: SimConfig) -> State:
                             "start the run again without --resume (or restore the file)") from None
     current = json.loads(json.dumps(cfg.to_dict(), sort_keys=True))
     current.pop("taps", None)
-    if saved != current:
+    # parameters added after the run was started keep their defaults
+    if any(current.get(k) != v for k, v in saved.items()):
         raise SequenceError(path, "the checkpoint was written with other parameters than run.json",
                             "resume the directory it belongs to, or start a new run")
     if state.pos.shape != (cfg.n, 3) or state.img.shape != (cfg.n, 2) or not np.isfinite(state.pos).all():

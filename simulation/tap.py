@@ -127,6 +127,7 @@ class SimConfig:
     inhibit_layer: float = 2.0
     inhibit_p_at_R: float = 1e-6
     max_sweeps: int = 5000
+    skin: float = 0.6
     gas_phi: float = 0.10
     save_every: int = 1
     checkpoint_every: int = 100
@@ -163,6 +164,8 @@ class SimConfig:
                 "or fewer spheres")
         if not (0 < self.gas_phi <= 0.3):
             raise ParameterError(f"gas_phi = {self.gas_phi}: the initial gas fraction must be in (0, 0.3]")
+        if not (self.skin >= 0 and math.isfinite(self.skin)):
+            raise ParameterError(f"skin = {self.skin}: the Verlet skin must be >= 0 R (0 = cell lists only)")
         if self.max_sweeps < 1:
             raise ParameterError(f"max_sweeps = {self.max_sweeps}: must be >= 1")
         if self.save_every < 1 or self.checkpoint_every < 1:
@@ -181,6 +184,7 @@ class SimConfig:
     def from_dict(cls, d: dict) -> "SimConfig":
         names = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in d.items() if k in names}
+        kw.setdefault("skin", 0.0)  # runs written before Verlet lists used the cell list only
         if "jump_thresholds_D" in kw:
             kw["jump_thresholds_D"] = tuple(kw["jump_thresholds_D"])
         return cls(**kw)
@@ -243,7 +247,8 @@ def initial_packing(cfg: SimConfig) -> tuple[State, dict]:
     frozen = np.zeros(cfg.n, np.uint8)
     dstar = np.full(cfg.n, np.inf)
     sweeps, capped, _, _ = K.settle(pos, img, L, cell_columns(cfg), cfg.step, cfg.noise,
-                                    np.uint64(cfg.seed), 0, 10 ** 7, mobile, frozen, pos.copy(), dstar)
+                                    np.uint64(cfg.seed), 0, 10 ** 7, mobile, frozen, pos.copy(), dstar,
+                                    False, cfg.skin)
     return State(0, pos, img, np.zeros(0)), {"sweeps": int(sweeps), "capped": bool(capped)}
 
 
@@ -301,7 +306,7 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
     tap = state.tap + 1
     sweeps, capped, n_inh, n_undone = K.settle(
         state.pos, state.img, L, nc, cfg.step, cfg.noise, np.uint64(cfg.seed), tap,
-        cfg.max_sweeps, mobile, frozen, pre, dstar)
+        cfg.max_sweeps, mobile, frozen, pre, dstar, False, cfg.skin)
     state.tap = tap
     post = state.unwrapped(L)
     disp = post - pre
@@ -367,7 +372,7 @@ def tap0_row(cfg: SimConfig, state: State) -> dict:
 
 
 def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float = 0.0, seed: int = 0,
-              max_sweeps: int = 10 ** 6) -> tuple[np.ndarray, np.ndarray, dict]:
+              max_sweeps: int = 10 ** 6, skin: float = 0.6) -> tuple[np.ndarray, np.ndarray, dict]:
     """Settle arbitrary non-overlapping spheres by the redeposition alone (no dilation).
 
     Parameters
@@ -388,7 +393,7 @@ def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float =
     info : dict
         ``sweeps``, ``capped``.
     """
-    cfg = SimConfig(n=len(pos), box=box, step=step, noise=noise, seed=seed)
+    cfg = SimConfig(n=len(pos), box=box, step=step, noise=noise, seed=seed, skin=skin)
     cfg.validate()
     p = np.array(pos, dtype=float, copy=True)
     if p.ndim != 2 or p.shape[1] != 3 or not np.isfinite(p).all():
@@ -401,5 +406,5 @@ def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float =
     n = len(p)
     sweeps, capped, _, _ = K.settle(p, img, float(box), cell_columns(cfg), step, noise, np.uint64(seed),
                                     0, max_sweeps, np.ones(n, np.uint8), np.zeros(n, np.uint8),
-                                    p.copy(), np.full(n, np.inf))
+                                    p.copy(), np.full(n, np.inf), False, skin)
     return p, img, {"sweeps": int(sweeps), "capped": bool(capped)}

@@ -35,12 +35,13 @@ def test_sphere_rolls_off_a_floor_sphere_and_lands_beside_it():
     assert p[1, 1] == pytest.approx(4.0)  # rolls in the plane of the contact
 
 
+@pytest.mark.parametrize("skin", [0.0, 0.6])
 @pytest.mark.parametrize("centre", [(4.0, 4.0), (0.0, 0.0), (7.9, 0.2)])
-def test_sphere_settles_in_the_tetrahedral_pocket_also_across_the_box_edges(centre):
+def test_sphere_settles_in_the_tetrahedral_pocket_also_across_the_box_edges(centre, skin):
     L = 8.0
     tri = _triangle(*centre)
     top = np.array([[centre[0] + 0.2, centre[1] - 0.1, 7.0]])
-    p, img, _ = redeposit(np.vstack([tri, top]), L)
+    p, img, _ = redeposit(np.vstack([tri, top]), L, skin=skin)
     assert p[3, 2] == pytest.approx(POCKET_Z, abs=1e-9)
     dx = (p[3, 0] - centre[0] + L / 2) % L - L / 2
     dy = (p[3, 1] - centre[1] + L / 2) % L - L / 2
@@ -71,8 +72,9 @@ def test_initial_packing_is_settled_and_loose():
     assert state.pos[:, 2].max() < 40.0
 
 
-def test_taps_keep_hard_sphere_constraints_and_supports():
-    cfg, state, _ = _small(eps=0.05)
+@pytest.mark.parametrize("skin", [0.0, 0.6])
+def test_taps_keep_hard_sphere_constraints_and_supports(skin):
+    cfg, state, _ = _small(eps=0.05, skin=skin)
     for _ in range(5):
         r = do_tap(cfg, state)
         _check_packing(cfg, state)
@@ -179,3 +181,23 @@ def test_bad_parameters_fail_before_work(kw, match):
         SimConfig(**kw).validate()
     with pytest.raises(ParameterError, match=match):
         initial_packing(SimConfig(**kw))
+
+
+def test_verlet_lists_find_the_same_neighbours_as_the_cells():
+    cfg, state, _ = _small(n=400, box=12.0)
+    L = cfg.box
+    rcut = 2.0 + 2.5 * cfg.step + 1e-9
+    nbr, cnt, ok = K.build_verlet(state.pos, L, rcut + 0.6, 64)
+    assert ok
+    d = state.pos[:, None, :] - state.pos[None, :, :]
+    d[..., :2] -= L * np.round(d[..., :2] / L)
+    r = np.sqrt((d ** 2).sum(-1))
+    np.fill_diagonal(r, np.inf)
+    for i in range(len(r)):
+        assert set(nbr[i, : cnt[i]].tolist()) == set(np.flatnonzero(r[i] < rcut + 0.6).tolist())
+
+
+def test_old_run_configs_without_skin_resume_on_cell_lists():
+    d = SimConfig().to_dict()
+    d.pop("skin")
+    assert SimConfig.from_dict(d).skin == 0.0
