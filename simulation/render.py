@@ -958,13 +958,23 @@ def _axis(source: PositionSource, params: RenderParams, window: Window | None):
                          "give it (y, x) in um or a window")
 
 
+def _jump_z_ok(j, params: RenderParams, window: Window) -> np.ndarray:
+    """Jumps whose bead, after the jump, is imaged in z: inside the stack, or cut by the section plane."""
+    r = params.radius_um
+    z = j["z_um"].to_numpy()
+    if params.section_z_um is not None:
+        return np.abs(z - params.section_z_um) < r
+    return (z - r >= window.z_um[0]) & (z + r <= window.z_um[1])
+
+
 def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, window: Window | None = None,
-                        max_taps: int | None = None):
+                        max_taps: int | None = None, allowed_taps=None):
     """Pick a container axis and a tap range holding at least ``k`` recorded jumps.
 
     Jumps (``d_D >= params.jump_threshold_D``) count when the bead after the
     jump lies in the scored volume: wholly inside the container (or the
-    window) and inside the window's height range.
+    window) and inside the window's height range (for sections: cut by the
+    section plane).  The shortest run of taps holding ``k`` of them wins.
 
     Parameters
     ----------
@@ -978,6 +988,8 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
         Window whose size (not position) is kept; default from the container.
     max_taps : int, optional
         Refuse ranges longer than this.
+    allowed_taps : sequence of int, optional
+        Search only among these taps (e.g. ``--taps 0:500``).
 
     Returns
     -------
@@ -990,6 +1002,10 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
         raise ParameterError("--around-jumps needs the simulator's jumps.parquet in the run directory; "
                              "render explicit --taps instead")
     j = source.jumps[source.jumps["d_D"] >= params.jump_threshold_D]
+    stored = set(int(t) for t in source.taps)
+    if allowed_taps is not None:
+        stored &= set(int(t) for t in allowed_taps)
+        j = j[j["tap"].isin(stored) & (j["tap"] - 1).isin(stored)]
     if len(j) < k:
         raise ParameterError(f"the run records {len(j)} jumps of at least {params.jump_threshold_D} D, fewer than "
                              f"the {k} asked for; ask for fewer or simulate more taps")
@@ -1001,7 +1017,7 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
     xy = j[["x_um", "y_um"]].to_numpy()
     if source.box_xy_um is not None:
         xy = np.mod(xy, np.array(source.box_xy_um))
-    z_ok = ((j["z_um"] - r >= window.z_um[0]) & (j["z_um"] + r <= window.z_um[1])).to_numpy()
+    z_ok = _jump_z_ok(j, params, window)
     taps = j["tap"].to_numpy()
     cands = xy[z_ok]
     best = None
@@ -1025,7 +1041,6 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
         raise ParameterError(f"no placement of the field of view holds {k} jumps at once; ask for fewer jumps "
                              "or use a larger window / container")
     _, t0, t1, axis = best
-    stored = set(int(t) for t in source.taps)
     tap_list = [t for t in range(max(t0 - 1, int(source.taps[0])), t1 + 1) if t in stored]
     if max_taps is not None and len(tap_list) > max_taps:
         raise ParameterError(f"{k} jumps need {len(tap_list)} taps ({tap_list[0]}..{tap_list[-1]}), more than the "
@@ -1048,7 +1063,7 @@ def _count_jumps(j, axis, tap_list, params, win, source) -> int:
         hx = 0.5 * (win.x_um[1] - win.x_um[0])
         hy = 0.5 * (win.y_um[1] - win.y_um[0])
         inside = (np.abs(d[:, 0]) + r <= hx) & (np.abs(d[:, 1]) + r <= hy)
-    z_ok = ((j["z_um"] - r >= win.z_um[0]) & (j["z_um"] + r <= win.z_um[1])).to_numpy()
+    z_ok = _jump_z_ok(j, params, win)
     in_taps = np.isin(j["tap"].to_numpy(), tap_list[1:])
     return int((inside & z_ok & in_taps).sum())
 
@@ -1126,7 +1141,8 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
         Taps to image (``"0:50"`` style strings accepted); default all stored.
     around_jumps : int, optional
         Place the container and choose the taps so that at least this many
-        recorded jumps fall in the scored volume (overrides ``taps``).
+        recorded jumps fall in the scored volume (searching within ``taps``
+        when both are given).
     format, compression, overwrite
         Passed to :func:`acquisition.writers.write_sequence`.
     progress : callable, optional
@@ -1136,6 +1152,19 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     -------
     pathlib.Path
         ``out``.
+
+    Notes
+    -----
+    ``truth.parquet`` has one row per rendered bead image and tap: ``tap,
+    particle, x_um, y_um, z_um, r_um`` (image frame), ``visible`` (fraction of
+    the bead's volume inside the imaged box; for sections, of its apparent
+    disc inside the field), ``d_D`` (displacement since the previous image of
+    the sequence, from unwrapped positions; NaN on the first image),
+    ``jumped`` (``d_D >= params.jump_threshold_D``), ``copy`` (0, or the
+    index of the periodic image when the field of view shows a bead twice
+    across the box's periodic edge), and for sections ``r_apparent_um`` and
+    ``above`` (centre above the plane).  Beads outside the container or cut by
+    its wall are neither rendered nor listed.
     """
     from acquisition._atomic import atomic_path
     from acquisition.writers import write_sequence
@@ -1146,7 +1175,8 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
         taps = parse_taps(taps, source.taps)
     jumps_info = None
     if around_jumps is not None:
-        axis, taps, window, njumps = choose_around_jumps(source, int(around_jumps), params, window)
+        axis, taps, window, njumps = choose_around_jumps(source, int(around_jumps), params, window,
+                                                         allowed_taps=taps)
         jumps_info = {"asked": int(around_jumps), "in_scored_volume": njumps}
         if params.container_diameter_um is not None and params.container_axis_yx_um is None:
             params = params.replace(container_axis_yx_um=axis)

@@ -150,3 +150,18 @@ def test_displacement_across_the_periodic_edge_uses_unwrapped_positions(tmp_path
     moved = truth[(truth["tap"] == 1) & (truth["particle"] == 0)]
     assert len(moved) == 2 and moved["d_D"].to_numpy() == pytest.approx([0.15, 0.15])
     assert not truth["jumped"].any()
+
+
+def test_around_jumps_within_given_taps_and_for_sections(tmp_path):
+    run, N = _lattice_run(tmp_path)
+    src = load_positions(run)
+    p = RenderParams.preset("realistic")
+    axis, taps, win, n = choose_around_jumps(src, 1, p, allowed_taps=range(15, 30))
+    assert taps == [19, 20] and n == 1
+    # sections: a jump counts when the moved bead is cut by the plane (upper layer at 780 um, plane 550 um)
+    s = RenderParams.preset("section")
+    assert choose_around_jumps(src, 2, s)[1] == [11, 12, 13]
+    with pytest.raises(Exception, match="fewer than"):
+        choose_around_jumps(src, 1, s.replace(section_z_um=2000.0), allowed_taps=range(0, 4))
+    with pytest.raises(Exception, match="no placement"):
+        choose_around_jumps(src, 1, s.replace(section_z_um=2000.0))  # the plane cuts no moved bead
