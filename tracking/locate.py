@@ -94,21 +94,25 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     """
     from scipy.optimize import minimize
 
-    order = np.argsort(-np.asarray(radii))[: max(1, n_beads)]
-    c, r = np.asarray(centres)[order], np.asarray(radii)[order]
+    c, r = np.asarray(centres, float), np.asarray(radii, float)
+    active = np.zeros(len(c), bool)
+    active[np.argsort(-r)[: max(1, n_beads)]] = True  # fit the largest sections; every bead stays in the model
     dz, dy, dx = voxel_um
     x0 = np.log([start[0] or dz, start[1] or dx])
+    lo, hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
+    pad = 3.5 * 2.0 * max(dz, dx) + 0.5 * max(dz, dx)  # one voxel set for every candidate, so costs compare
 
     def cost(logs):
+        logs = np.clip(logs, lo, hi)
         sz, sxy = np.exp(logs)
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
-                           n_sweeps=1, n_iter=4, noise=noise)
-        return float(np.nansum(res.rms**2 * res.nvox))
+                           n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active)
+        return float(np.nansum((res.rms**2 * res.nvox)[active]))
 
     simplex = np.array([x0, x0 + [0.4, 0.0], x0 + [0.0, 0.4]])  # +-50 % steps: the default is tiny at log(1) = 0
     opt = minimize(cost, x0, method="Nelder-Mead",
                    options={"xatol": 0.02, "fatol": 1e-5, "maxiter": 60, "initial_simplex": simplex})
-    sz, sxy = np.exp(opt.x)
+    sz, sxy = np.exp(np.clip(opt.x, lo, hi))
     return float(sz), float(sxy)
 
 

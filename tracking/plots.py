@@ -57,6 +57,8 @@ def overlay_slices(image, beads, *, voxel_um, origin_um, path, n_slices: int = 6
                 ax.add_patch(Circle((b.x_um, b.y_um), r, fill=False, color="tab:red" if h > 0 else "tab:cyan", lw=1.0))
                 ax.plot(b.x_um, b.y_um, "+", color="yellow", ms=4)
                 n_cut += 1
+        ax.set_xlim(extent[0], extent[1])
+        ax.set_ylim(extent[2], extent[3])
         ax.set_title(f"slice {k} (z = {z:.1f} µm): {n_cut} beads", fontsize=9)
         ax.set_xlabel("x (µm)")
         ax.set_ylabel("y (µm)")

@@ -159,7 +159,7 @@ def image_noise(image, dark=None) -> tuple[float, float]:
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
-                 active=None, noise=None) -> RefineResult:
+                 active=None, noise=None, roi_pad_um: float | None = None) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -189,6 +189,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     noise : (v0, v1), optional
         Voxel variance model v0 + v1 (I - a) in ADU^2 (I - a the modelled signal
         above the dark level); measured on the image (:func:`image_noise`) if omitted.
+    roi_pad_um : float, optional
+        Each bead is fitted on the voxels within R + ``roi_pad_um`` of its
+        centre; default 3.5 blur widths plus half a voxel.
 
     Returns
     -------
@@ -203,7 +206,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     origin = np.asarray(origin_um, np.float64)
     voxel = np.asarray(voxel_um, np.float64)
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
-    pad = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel))
+    pad = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel)) if roi_pad_um is None else float(roi_pad_um)
     lv = _initial_levels(img, centres, radii, origin, voxel) if levels is None else np.array(levels, np.float64)
     act = np.ones(n, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     p = np.empty((n, K.NPAR))
