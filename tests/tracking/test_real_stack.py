@@ -1,0 +1,28 @@
+"""The real confocal stack of dark spheres (PERI's demo image) runs through tapjump track."""
+
+from __future__ import annotations
+
+import json
+
+import pandas as pd
+
+from validation.cli import main
+
+
+def test_peri_stack_tracks_and_draws(peri_stack, tmp_path, capsys):
+    # the data's README: voxel about 1 x 1 x 1, sphere diameter about 10 voxels
+    out = tmp_path / "out"
+    rc = main(["track", str(peri_stack), "--out", str(out), "--voxel-um", "1,1,1", "--diameter-um", "10", "-q",
+               "--plot"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "only one tap" in text
+    pos = pd.read_parquet(out / "positions.parquet")
+    assert len(pos) >= 25                                   # by eye the stack holds about 40 spheres
+    assert pos.r_um.between(3.75, 6.25).all()
+    assert pos[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].lt(0.5).all().all()
+    run = json.loads((out / "run.json").read_text())
+    sz, sxy = run["scene"]["psf_sigma_um"]
+    assert 0.5 < sxy < 5 and 0.5 < sz < 5                  # a blurred, not a sharp and not a flat, image
+    assert (out / "detections.png").stat().st_size > 10_000
+    assert len(pd.read_parquet(out / "jumps.parquet")) == 0
