@@ -17,6 +17,7 @@ from importlib.metadata import PackageNotFoundError, version
 COMMAND_MODULES = (
     "acquisition._cli",
     "simulation._cli",
+    "simulation._render_cli",
     "tracking._cli",
     "validation._cli",
 )
