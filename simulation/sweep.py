@@ -91,7 +91,7 @@ def run_sweep(configs, out, *, scheduler: str | None = None, workers: int | None
     else:
         import os
         cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                               processes=True, dashboard_address=None)
+                               processes=True, dashboard_address=":0")
         client = Client(cluster)
     try:
         futs = [client.submit(run_one, c.to_dict(), str(out / run_name(c)), pure=False)
