@@ -462,18 +462,19 @@ def poisson_sample(lam, state, logfact):
 
 
 @njit(cache=True, inline="always")
-def poisson_split(lam, state, logfact, cdf, off, length, guide, G):
-    """Poisson deviate as Poisson(m) + Poisson(lam - m), m = floor(lam).
+def poisson_split(lam, state, logfact, cdf, off, length, guide, scale, G):
+    """Poisson deviate as Poisson(m / scale) + Poisson(lam - m / scale), m = floor(lam * scale).
 
-    The integer part is drawn by inversion from tabulated CDFs (``cdf`` from
-    ``off[m]``, ``length[m]`` entries, guide table of ``G`` entries per m);
-    the fractional part by inversion; the sum of independent Poisson
-    deviates is Poisson of the summed mean, so the result is exact.  Means
-    beyond the table fall back to :func:`poisson_sample`.
+    The first part is drawn by inversion from tabulated CDFs (``cdf`` from
+    ``off[m]``, ``length[m]`` entries, a guide table of ``G`` entries per m),
+    the small remainder (below 1 / scale) by inversion, usually accepted as 0
+    without an exponential.  The sum of independent Poisson deviates is
+    Poisson of the summed mean, so the result is exact.  Means beyond the
+    tables fall back to :func:`poisson_sample`.
     """
     if lam <= 0.0:
         return 0.0, state
-    m = int(lam)
+    m = int(lam * scale)
     if m >= off.shape[0]:
         return poisson_sample(lam, state, logfact)
     k = 0
@@ -484,7 +485,7 @@ def poisson_split(lam, state, logfact, cdf, off, length, guide, G):
         last = length[m] - 1
         while k < last and cdf[o + k] < u:
             k += 1
-    d = lam - m
+    d = lam - m / scale
     if d > 0.0:
         state, u = _uniform(state)
         if u <= 1.0 - d:  # 1 - d <= exp(-d) = P(0): accept 0 without the exponential
@@ -557,7 +558,7 @@ def _normal(state, kn, wn, fn):
 
 @njit(cache=True, parallel=True)
 def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noise, rounding, logfact,
-           cdf, off, length, guide, G, kn, wn, fn):
+           cdf, off, length, guide, scale, G, kn, wn, fn):
     """Detector: photons, shot noise, read noise, gain, offset, rounding, saturation.
 
     Parameters
@@ -583,8 +584,8 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         Draw shot and read noise; round to integers.
     logfact : float64 array
         ``log(k!)`` for k = 0, 1, ... (speeds up the Poisson rejection step).
-    cdf, off, length, guide, G
-        Poisson CDF tables of the integer means (see :func:`poisson_split`).
+    cdf, off, length, guide, scale, G
+        Poisson CDF tables of the means m / scale (see :func:`poisson_split`).
     kn, wn, fn
         Ziggurat tables of the read-noise normal deviates (:func:`ziggurat_tables`).
     """
@@ -601,7 +602,7 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
                 # one stream per row: reproducible whatever the number of threads
                 state = _mix(key ^ (np.uint64(k * ny + j + 1) * _GOLDEN))
                 for i in range(nx):
-                    n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, G)
+                    n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, scale, G)
                     cnt[i] = n
                 if read_noise > 0.0:
                     for i in range(nx):

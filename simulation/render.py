@@ -57,9 +57,19 @@ _LOGFACT = np.concatenate([[0.0], np.cumsum(np.log(np.arange(1, 4096, dtype=np.f
 _GUIDE = 128
 
 
-def _poisson_tables(m_max: int):
-    """CDF tables of Poisson(m), m = 0 .. m_max - 1, with guide tables (see ``poisson_split``)."""
-    return _poisson_tables_cached(int(min(max(m_max, 1), 4096)))
+def _poisson_tables(lam_max: float):
+    """Poisson CDF tables for means up to ``lam_max`` (see ``poisson_split``): (cdf, off, length, guide, scale).
+
+    The means are tabulated every 1/scale photons, scale <= 16 chosen so the
+    tables stay under ~2 MB; larger means use the PTRS sampler.
+    """
+    lam_max = max(float(lam_max), 1.0)
+    for scale in (16, 8, 4, 2, 1):
+        est = scale * lam_max * (0.5 * lam_max + 6.0 * math.sqrt(lam_max) + 13.0)
+        if est <= 2 ** 18:
+            break
+    n = int(min(scale * lam_max + 1, 512 if scale == 1 else 1e9))
+    return _poisson_tables_cached(n, scale)
 
 
 @functools.lru_cache(maxsize=1)
@@ -70,23 +80,24 @@ def _ziggurat():
 
 
 @functools.lru_cache(maxsize=8)
-def _poisson_tables_cached(m_max: int):
+def _poisson_tables_cached(m_max: int, scale: int):
     from scipy.special import gammaln
 
     cdfs, off, length = [], np.zeros(m_max, np.int64), np.zeros(m_max, np.int64)
     guide = np.zeros(m_max * _GUIDE, np.int32)
     pos = 0
     for m in range(m_max):
-        kmax = m + int(math.ceil(12.0 * math.sqrt(m))) + 12
+        mu = m / scale
+        kmax = int(math.ceil(mu + 12.0 * math.sqrt(mu))) + 12
         k = np.arange(kmax + 1, dtype=np.float64)
-        logp = -m + k * math.log(m) - gammaln(k + 1) if m > 0 else np.where(k == 0, 0.0, -np.inf)
+        logp = -mu + k * math.log(mu) - gammaln(k + 1) if m > 0 else np.where(k == 0, 0.0, -np.inf)
         c = np.cumsum(np.exp(logp))
         c[-1] = max(c[-1], 1.0)
         cdfs.append(c)
         off[m], length[m] = pos, len(c)
         guide[m * _GUIDE:(m + 1) * _GUIDE] = np.searchsorted(c, np.arange(_GUIDE) / _GUIDE, side="left")
         pos += len(c)
-    return np.concatenate(cdfs), off, length, guide
+    return np.concatenate(cdfs), off, length, guide, float(scale)
 
 
 # ============================================================================ parameters
@@ -705,8 +716,8 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         P = P[nz // 2: nz // 2 + 1]
     t2 = clock()
     out = np.empty(P.shape, _DTYPES[params.dtype])
-    tables = _poisson_tables(int(params.photons * (float(P.max(initial=0.0)) + params.background)) + 1
-                             if params.noise else 1)
+    tables = _poisson_tables(params.photons * (float(P.max(initial=0.0)) + params.background) if params.noise
+                             else 1.0)
     K.detect(P, out, _stream_key(params.seed, tap), float(params.photons), float(params.background),
              float(params.gain), float(params.read_noise_e), float(params.offset_adu), params.vmax,
              bool(params.noise), params.dtype != "float32", _LOGFACT, *tables, _GUIDE, *_ziggurat())

@@ -75,7 +75,7 @@ def test_uniform_fluid_mean_and_variance_match_noise_model(photons, read, gain, 
     assert img.var() == pytest.approx(var, rel=0.02)
 
 
-@pytest.mark.parametrize("tables", [300, 1], ids=["tables", "ptrs"])
+@pytest.mark.parametrize("tables", [40.0, 300.0, 1.0], ids=["tables16", "tables2", "ptrs"])
 @pytest.mark.parametrize("lam", [0.7, 6.0, 30.4, 250.5])
 def test_poisson_sampler_pmf_small_and_large_mean(lam, tables):
     from scipy import stats
