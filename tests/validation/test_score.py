@@ -1,0 +1,92 @@
+"""The scorer on exact and perturbed truth, with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from validation.score import match_tap, score
+
+D = 600.0
+
+
+def _truth(n=40, taps=3, seed=0):
+    rng = np.random.default_rng(seed)
+    base = rng.uniform(0, 6000, (n, 3))
+    rows = []
+    for t in range(taps):
+        pos = base + rng.normal(0, 2, base.shape) * t
+        for p in range(n):
+            rows.append({"tap": t, "particle": p, "x_um": pos[p, 0], "y_um": pos[p, 1], "z_um": pos[p, 2],
+                         "r_um": 300.0, "visible": 1.0, "d_D": np.nan if t == 0 else 0.003, "jumped": False})
+    return pd.DataFrame(rows)
+
+
+def _as_found(truth, offset=(0.0, 0.0, 0.0), sigma=1.0):
+    f = truth.copy()
+    for ax, o in zip("xyz", offset):
+        f[f"{ax}_um"] = f[f"{ax}_um"] + o
+        f[f"sigma_{ax}_um"] = sigma
+    f["particle"] = f["particle"] + 1000
+    return f
+
+
+def test_exact_truth_scores_perfectly():
+    t = _truth()
+    s = score(_as_found(t), t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    assert s.value("recall") == 1 and s.value("precision") == 1 and s.value("f1") == 1
+    for ax in "xyz":
+        assert s.value(f"rmse_{ax}") == pytest.approx(0, abs=1e-9)
+        assert s.value(f"disp_rmse_{ax}_D") == pytest.approx(0, abs=1e-12)
+
+
+def test_known_offsets_missing_and_false_beads():
+    t = _truth(n=40, taps=2)
+    f = _as_found(t, offset=(0.6, -1.2, 2.4))
+    f = f.drop(f.index[:4])                                     # 4 missed
+    extra = f.iloc[:3].copy()
+    extra["x_um"] += 1e5                                        # 3 false, far from anything
+    f = pd.concat([f, extra])
+    s = score(f, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    assert s.value("recall") == pytest.approx(76 / 80)
+    assert s.value("precision") == pytest.approx(76 / 79)
+    assert s.value("rmse_x") == pytest.approx(0.6) and s.value("bias_y") == pytest.approx(-1.2)
+    assert s.value("rmse_z_D") == pytest.approx(2.4 / D)
+    assert s.value("disp_rmse_x_D") == pytest.approx(0, abs=1e-12)   # a constant offset cancels in displacements
+
+
+def test_calibration_and_pixel_locking():
+    rng = np.random.default_rng(3)
+    t = _truth(n=400, taps=1)
+    f = _as_found(t)
+    sig = rng.uniform(0.5, 2.0, len(f))
+    for ax in "xyz":
+        f[f"sigma_{ax}_um"] = sig
+        f[f"{ax}_um"] = t[f"{ax}_um"] + rng.normal(0, 1, len(f)) * sig
+    s = score(f, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    for q in range(1, 5):
+        assert 0.77 < s.value(f"calib_x_q{q}") < 1.3
+    assert s.value("ks_pixel_lock_x_p") > 0.01
+    # snapping every centre to the voxel grid is pixel locking: the KS test must see it
+    locked = f.copy()
+    locked["x_um"] = np.round(locked["x_um"] / 12) * 12
+    assert score(locked, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0)).value("ks_pixel_lock_x_p") < 1e-6
+
+
+def test_jump_recall_precision_with_ambiguous_excluded():
+    t = _truth(n=20, taps=2)
+    t.loc[(t.tap == 1) & (t.particle == 3), "d_D"] = 0.4     # a true jump
+    t.loc[(t.tap == 1) & (t.particle == 5), "d_D"] = 0.2     # ambiguous
+    f = _as_found(t)
+    jumps = pd.DataFrame({"tap": [1, 1, 1], "particle": [1003, 1005, 1007]})   # hit, ambiguous, false
+    s = score(f, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0), jumps=jumps)
+    assert s.value("jumps_true") == 1 and s.value("jump_recall") == 1.0
+    assert s.value("jump_precision") == pytest.approx(0.5) and s.value("jumps_false") == 1
+
+
+def test_match_respects_the_gate():
+    a = pd.DataFrame({"x_um": [0.0, 1000.0], "y_um": [0.0, 0.0], "z_um": [0.0, 0.0]})
+    b = pd.DataFrame({"x_um": [100.0, 1200.0], "y_um": [0.0, 0.0], "z_um": [0.0, 0.0]})
+    fi, ti = match_tap(a, b, 150.0)
+    assert list(fi) == [0] and list(ti) == [0]

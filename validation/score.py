@@ -1,0 +1,196 @@
+"""Score tracker output against the renderer's exact truth.
+
+Matching is per tap by optimal assignment (Hungarian) with a gate of 0.5 R.
+Detection is scored on the beads whose centre lies inside the imaged volume
+with at least half of the bead visible (``visible >= 0.5``); found beads
+matched to other truth beads (cut by the border) are neither hits nor false
+positives.  Jumps follow DESIGN.md: a truth jump is a net displacement of at
+least 0.25 D between consecutive images; truth displacements between 0.15 D
+and 0.25 D are ambiguous and count neither as missed nor as false.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["match_tap", "score", "Score"]
+
+AXES = ("x", "y", "z")
+
+
+def match_tap(found: pd.DataFrame, truth: pd.DataFrame, gate_um: float) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal one-to-one matching of found to true centres within ``gate_um``; returns index pairs."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial import cKDTree
+
+    if len(found) == 0 or len(truth) == 0:
+        return np.zeros(0, int), np.zeros(0, int)
+    a = found[["x_um", "y_um", "z_um"]].to_numpy(float)
+    b = truth[["x_um", "y_um", "z_um"]].to_numpy(float)
+    tree = cKDTree(b)
+    pairs = tree.query_ball_point(a, gate_um)
+    rows, cols, dist = [], [], []
+    for i, js in enumerate(pairs):
+        for j in js:
+            rows.append(i)
+            cols.append(j)
+            dist.append(np.linalg.norm(a[i] - b[j]))
+    if not rows:
+        return np.zeros(0, int), np.zeros(0, int)
+    big = 10.0 * gate_um
+    cost = np.full((len(a), len(b)), big)
+    cost[rows, cols] = dist
+    r, c = linear_sum_assignment(cost)
+    ok = cost[r, c] < gate_um
+    return r[ok], c[ok]
+
+
+@dataclass
+class Score:
+    """Scores of one tracked sequence against its truth (lengths in µm unless named D)."""
+
+    table: pd.DataFrame        # one row per metric: name, value, unit
+    matches: pd.DataFrame      # matched pairs with errors and reported sigmas
+
+    def value(self, name: str) -> float:
+        return float(self.table.set_index("metric").loc[name, "value"])
+
+
+def _ks_pixel_locking(found_frac, true_frac):
+    from scipy.stats import ks_2samp
+
+    if len(found_frac) < 5:
+        return math.nan, math.nan
+    res = ks_2samp(found_frac, true_frac)
+    return float(res.statistic), float(res.pvalue)
+
+
+def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, voxel_um, origin_um,
+          jumps: pd.DataFrame | None = None, jump_D: float = 0.25, ambiguous_D: float = 0.15) -> Score:
+    """Compare tracked positions (and the jump catalogue) with the truth table.
+
+    Parameters
+    ----------
+    positions : DataFrame
+        Tracker output (``tap, particle, x_um, y_um, z_um, sigma_*_um``).
+    truth : DataFrame
+        ``truth.parquet`` of a rendered sequence.
+    diameter_um : float
+        Bead diameter D.
+    voxel_um, origin_um : tuple of 3 float
+        Grid of the images (for the pixel-locking test).
+    jumps : DataFrame, optional
+        The jump catalogue; scored if given.
+
+    Returns
+    -------
+    Score
+    """
+    R = 0.5 * diameter_um
+    rows = []
+    scored_truth = truth["visible"] >= 0.5
+    tp = fn = fp = 0
+    for tap, tr in truth.groupby("tap"):
+        fo = positions[positions["tap"] == tap]
+        fi, ti = match_tap(fo, tr, 0.5 * R)
+        matched_t = np.zeros(len(tr), bool)
+        matched_t[ti] = True
+        matched_f = np.zeros(len(fo), bool)
+        matched_f[fi] = True
+        sc = scored_truth.loc[tr.index].to_numpy()
+        tp += int((matched_t & sc).sum())
+        fn += int((~matched_t & sc).sum())
+        fp += int((~matched_f).sum())
+        for a, b in zip(fi, ti):
+            f, t = fo.iloc[a], tr.iloc[b]
+            row = {"tap": tap, "particle": int(f["particle"]), "truth_particle": int(t["particle"]),
+                   "scored": bool(sc[b])}
+            for ax in AXES:
+                row[f"e{ax}_um"] = float(f[f"{ax}_um"] - t[f"{ax}_um"])
+                row[f"sigma_{ax}_um"] = float(f.get(f"sigma_{ax}_um", np.nan))
+                row[f"true_{ax}_um"] = float(t[f"{ax}_um"])
+                row[f"{ax}_um"] = float(f[f"{ax}_um"])
+            rows.append(row)
+    m = pd.DataFrame(rows)
+    out = []
+
+    def add(name, value, unit=""):
+        out.append({"metric": name, "value": float(value), "unit": unit})
+
+    recall = tp / (tp + fn) if tp + fn else math.nan
+    precision = tp / (tp + fp) if tp + fp else math.nan
+    add("recall", recall)
+    add("precision", precision)
+    add("f1", 2 * recall * precision / (recall + precision) if recall + precision else math.nan)
+    add("n_truth_scored", tp + fn)
+    add("n_found", len(positions))
+    ms = m[m["scored"]] if len(m) else m
+    for ax in AXES:
+        e = ms[f"e{ax}_um"].to_numpy() if len(ms) else np.array([])
+        add(f"rmse_{ax}", np.sqrt(np.mean(e**2)) if len(e) else math.nan, "um")
+        add(f"rmse_{ax}_D", np.sqrt(np.mean(e**2)) / diameter_um if len(e) else math.nan, "D")
+        add(f"bias_{ax}", np.mean(e) if len(e) else math.nan, "um")
+        add(f"p95_abs_{ax}", np.percentile(np.abs(e), 95) if len(e) else math.nan, "um")
+    # displacement error between consecutive taps (same true particle, matched in both)
+    if len(ms):
+        d = ms.sort_values(["truth_particle", "tap"])
+        taps = np.sort(truth["tap"].unique())
+        d["frame"] = np.searchsorted(taps, d["tap"].to_numpy())
+        same = (d["truth_particle"].to_numpy()[1:] == d["truth_particle"].to_numpy()[:-1]) & \
+               (np.diff(d["frame"].to_numpy()) == 1)
+        for ax in AXES:
+            e = d[f"e{ax}_um"].to_numpy()
+            de = (e[1:] - e[:-1])[same]
+            add(f"disp_rmse_{ax}_D", np.sqrt(np.mean(de**2)) / diameter_um if len(de) else math.nan, "D")
+        # uncertainty calibration: spread of error / sigma in each quartile of sigma
+        for ax in AXES:
+            s = ms[f"sigma_{ax}_um"].to_numpy()
+            e = ms[f"e{ax}_um"].to_numpy()
+            okk = np.isfinite(s) & (s > 0)
+            if okk.sum() >= 8:
+                q = np.quantile(s[okk], [0, 0.25, 0.5, 0.75, 1.0])
+                for k in range(4):
+                    sel = okk & (s >= q[k]) & (s <= q[k + 1])
+                    add(f"calib_{ax}_q{k + 1}", np.std(e[sel] / s[sel]) if sel.sum() > 2 else math.nan)
+        # pixel locking: fractional voxel positions of found vs true centres
+        for k, ax in enumerate(("z", "y", "x")):
+            vox, org = voxel_um[k], origin_um[k]
+            ff = ((ms[f"{ax}_um"].to_numpy() - org) / vox) % 1.0
+            tf = ((ms[f"true_{ax}_um"].to_numpy() - org) / vox) % 1.0
+            stat, p = _ks_pixel_locking(ff, tf)
+            add(f"ks_pixel_lock_{ax}_p", p)
+    if jumps is not None:
+        add_jump_scores(add, positions, truth, jumps, m, jump_D, ambiguous_D)
+    return Score(pd.DataFrame(out), m)
+
+
+def add_jump_scores(add, positions, truth, jumps, matches, jump_D, ambiguous_D):
+    """Jump recall and precision; a found jump matches a truth jump of the same bead at the same tap."""
+    tj = truth[truth["d_D"] >= jump_D]
+    amb = truth[(truth["d_D"] >= ambiguous_D) & (truth["d_D"] < jump_D)]
+    key = {(int(r.tap), int(r.particle)): int(r.truth_particle) for r in matches.itertuples()}
+    found_truth = set()
+    false = 0
+    for r in jumps.itertuples():
+        tpart = key.get((int(r.tap), int(r.particle)))
+        if tpart is None:
+            false += 1
+            continue
+        if ((tj["tap"] == r.tap) & (tj["particle"] == tpart)).any():
+            found_truth.add((int(r.tap), tpart))
+        elif ((amb["tap"] == r.tap) & (amb["particle"] == tpart)).any():
+            continue  # ambiguous: neither found nor false
+        else:
+            false += 1
+    scored = tj[tj["visible"] >= 0.5]
+    n_true = len(scored)
+    hit = sum((int(t), int(p)) in found_truth for t, p in zip(scored["tap"], scored["particle"]))
+    add("jumps_true", n_true)
+    add("jumps_found", len(jumps))
+    add("jump_recall", hit / n_true if n_true else math.nan)
+    add("jump_precision", len(found_truth) / (len(found_truth) + false) if (len(found_truth) + false) else math.nan)
+    add("jumps_false", false)
