@@ -31,7 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--section-z-um", type=float, help="render one horizontal section per tap at this height (um)")
     p.add_argument("--seed", type=int, help="noise seed")
     p.add_argument("--format", default="tiff-folder", choices=("tiff-folder", "zarr"), help="output format")
-    p.add_argument("--compression", default="zlib", choices=("zlib", "none"), help="TIFF compression")
+    p.add_argument("--compression", default="none", choices=("zlib", "none"),
+                   help="TIFF compression (default none: noisy 16-bit stacks shrink little and zlib costs "
+                        "several seconds per 32 M-voxel tap)")
     p.add_argument("--no-overwrite", action="store_true", help="refuse to replace an existing output")
 
 

@@ -1134,7 +1134,7 @@ def parse_taps(spec: str, available) -> list[int]:
 
 def render_sequence(source, out, *, params: RenderParams, window: Window | None = None, taps=None,
                     around_jumps: int | None = None, format: str = "tiff-folder",
-                    compression: str | None = "zlib", overwrite: bool = True, progress=None) -> Path:
+                    compression: str | None = None, overwrite: bool = True, progress=None) -> Path:
     """Render a tap sequence and its ground truth into one directory, atomically.
 
     Parameters
@@ -1155,7 +1155,8 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
         recorded jumps fall in the scored volume (searching within ``taps``
         when both are given).
     format, compression, overwrite
-        Passed to :func:`acquisition.writers.write_sequence`.
+        Passed to :func:`acquisition.writers.write_sequence` (``compression``
+        defaults to None: uncompressed TIFFs, memory-mappable and fast).
     progress : callable, optional
         Called with (i, n) after each image.
 
@@ -1180,6 +1181,7 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     from acquisition._atomic import atomic_path
     from acquisition.writers import write_sequence
 
+    source_label = os.fspath(source) if isinstance(source, (str, os.PathLike)) else type(source).__name__
     if not isinstance(source, PositionSource):
         source = load_positions(source, diameter_um=params.diameter_um)
     if isinstance(taps, str):
@@ -1239,7 +1241,8 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
         container = {"kind": "cylinder", "diameter_um": params.container_diameter_um,
                      "axis_yx_um": [float(axis[0]), float(axis[1])]}
     provenance = {"renderer": "tapjump.simulation.render", "params": params.to_dict(), "window": window.to_dict(),
-                  "source": os.fspath(source.meta.get("_path", "")) if source.meta else "table",
+                  "source": source_label, "run": {k: source.meta[k] for k in ("N", "L", "seed", "version")
+                                                   if k in source.meta},
                   "periodic_box_xy_um": list(source.box_xy_um) if source.box_xy_um else None}
     if jumps_info:
         provenance["around_jumps"] = jumps_info
