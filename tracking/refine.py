@@ -96,7 +96,7 @@ def _initial_levels(image, centres, radii, origin, voxel):
     return levels
 
 
-def image_noise(image, dark=None) -> tuple[float, float]:
+def image_noise(image, dark=None, *, max_slabs: int = 12) -> tuple[float, float]:
     """Voxel noise variance ``v0 + v1 (I - dark)`` (ADU^2) measured on the image itself.
 
     The residual of each voxel against the mean of its 2 (sections: 4) or 6
@@ -110,14 +110,32 @@ def image_noise(image, dark=None) -> tuple[float, float]:
     image : ndarray (Z, Y, X) or (Y, X)
     dark : ndarray (Z,) or float, optional
         Dark level per slice (ADU); default the 1st percentile of the image.
+    max_slabs : int
+        Large stacks are sampled: at most this many slabs of 7 slices, evenly
+        spaced in z (the noise does not depend on where it is measured).
     """
-    img = np.asarray(image, np.float64)
+    img = np.asarray(image)
     if img.ndim == 2:
         img = img[None]
     nz = img.shape[0]
     if dark is None:
         dark = np.full(nz, np.percentile(img, 1.0))
     dark = np.broadcast_to(np.asarray(dark, float), (nz,))
+    sample = img[:: max(1, nz // 16)]
+    contrast = float(np.percentile(sample, 99) - np.percentile(sample, 1)) or 1.0
+    if nz > 7 * max_slabs:
+        starts = np.linspace(0, nz - 7, max_slabs).round().astype(int)
+        parts = [_noise_samples(img[a:a + 7].astype(np.float64), dark[a:a + 7], contrast) for a in starts]
+        lv = np.concatenate([p[0] for p in parts])
+        rs = np.concatenate([p[1] for p in parts])
+        return _fit_noise(lv, rs, parts[0][2])
+    lv, rs, factor = _noise_samples(img.astype(np.float64), dark, contrast)
+    return _fit_noise(lv, rs, factor)
+
+
+def _noise_samples(img, dark, contrast):
+    """Signal level above dark and Laplacian residual of the flat voxels of a (sub)stack."""
+    nz = img.shape[0]
     core = img[:, 1:-1, 1:-1] if nz < 3 else img[1:-1, 1:-1, 1:-1]
     if nz < 3:
         nb = (img[:, :-2, 1:-1] + img[:, 2:, 1:-1] + img[:, 1:-1, :-2] + img[:, 1:-1, 2:]) / 4.0
@@ -134,13 +152,14 @@ def image_noise(image, dark=None) -> tuple[float, float]:
 
     sm = gaussian_filter(img, 1.5)
     grad = np.sqrt(sum(g**2 for g in np.gradient(sm)[-2:])) if nz < 3 else np.sqrt(sum(g**2 for g in np.gradient(sm)))
-    contrast = float(np.percentile(img, 99) - np.percentile(img, 1)) or 1.0
     flat_all = grad < 0.03 * contrast
     flat = flat_all[:, 1:-1, 1:-1] if nz < 3 else flat_all[1:-1, 1:-1, 1:-1]
-    lv, rs = level[flat], res[flat]
-    if lv.size < 200:
-        v = float(np.median(res**2) / 0.4549 / factor)
-        return max(v, 1e-12), 0.0
+    if flat.sum() < 200:  # no flat region: fall back on every voxel
+        flat = np.ones_like(flat)
+    return level[flat], res[flat], factor
+
+
+def _fit_noise(lv, rs, factor):
     edges = np.unique(np.percentile(lv, np.linspace(0, 100, 11)))
     xs, ys = [], []
     for lo_, hi_ in zip(edges[:-1], edges[1:]):
