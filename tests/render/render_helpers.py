@@ -1,4 +1,4 @@
-"""Fixtures of the renderer tests: small packings and a fake simulation run directory."""
+"""Helpers of the renderer tests: small packings and a fake simulation run directory."""
 
 from __future__ import annotations
 
@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pandas as pd
-import pytest
 
 
 def random_packing(n, box_um, r_um=300.0, seed=0, gap_um=1.0, rng_r=0.0):
@@ -26,11 +25,6 @@ def random_packing(n, box_um, r_um=300.0, seed=0, gap_um=1.0, rng_r=0.0):
         pts.append(p)
         rad.append(r)
     return np.asarray(pts), np.asarray(rad)
-
-
-@pytest.fixture
-def packing():
-    return random_packing(12, (2400.0, 2400.0, 1800.0), seed=3, rng_r=0.05)
 
 
 def write_fake_run(path, positions_R, images, taps, L, jumps=None):

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_packing
+from render_helpers import random_packing
 
 from simulation import _render_kernels as K
 from simulation.render import (RenderParams, Window, _disc_rect_area_np, render_coverage, render_image,
@@ -55,6 +55,11 @@ def test_voxel_integral_single_voxel_against_fine_quadrature():
         fine = K.voxel_integral(*box, R, x64, w64, brk)
         fast = K.voxel_integral(*box, R, x4, w4, brk)
         assert abs(fast - fine) <= 1e-5 * 12 * 12 * 24
+
+
+@pytest.fixture
+def packing():
+    return random_packing(12, (2400.0, 2400.0, 1800.0), seed=3, rng_r=0.05)
 
 
 def _ideal(**kw):

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import random_packing
+from render_helpers import random_packing
 
 from simulation import _render_kernels as K
 from simulation.render import _GUIDE, _LOGFACT, RenderParams, _poisson_tables, _ziggurat, Window, gaussian_kernel, psf_sigmas_from_optics, render_image

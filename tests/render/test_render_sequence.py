@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
-from conftest import write_fake_run
+from render_helpers import write_fake_run
 
 from acquisition import open_sequence
 from simulation.render import RenderParams, Window, choose_around_jumps, load_positions, render_sequence
