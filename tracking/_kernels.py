@@ -48,10 +48,15 @@ def ball_profile(r, R, s):
     a = (R - r) / q
     b = (R + r) / q
     ea = math.exp(-a * a)
-    eb = math.exp(-b * b)
+    if b > 6.0:  # the far side of the ball: erf(b) = 1, exp(-b^2) = 0 to double precision
+        eb = 0.0
+        erfb = 1.0
+    else:
+        eb = math.exp(-b * b)
+        erfb = math.erf(b)
     rr = r if r > 1e-9 * R else 1e-9 * R
     h = ea - eb
-    m = 0.5 * (math.erf(a) + math.erf(b)) - s / (rr * _SQRT2PI) * h
+    m = 0.5 * (math.erf(a) + erfb) - s / (rr * _SQRT2PI) * h
     dh = (2.0 * a * ea + 2.0 * b * eb) / q
     dm = (-ea + eb) * _INVSQRTPI / q - s / _SQRT2PI * (dh / rr - h / (rr * rr))
     return m, dm
@@ -116,6 +121,23 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     j1 = 0
     i0 = 0
     i1 = 0
+    # neighbours' darkness (pall minus this bead's own input term) on a box with a margin, computed once
+    margin = 0.5 * roi_pad
+    rb = p[3] + roi_pad + margin
+    bk0 = max(0, int(math.floor((p[0] - rb - oz) / dz)))
+    bk1 = min(nz, int(math.ceil((p[0] + rb - oz) / dz)) + 1)
+    bj0 = max(0, int(math.floor((p[1] - rb - oy) / dy)))
+    bj1 = min(ny, int(math.ceil((p[1] + rb - oy) / dy)) + 1)
+    bi0 = max(0, int(math.floor((p[2] - rb - ox) / dx)))
+    bi1 = min(nx, int(math.ceil((p[2] + rb - ox) / dx)) + 1)
+    nbuf = np.empty((max(bk1 - bk0, 0), max(bj1 - bj0, 0), max(bi1 - bi0, 0)))
+    for kk in range(bk0, bk1):
+        z = oz + kk * dz
+        for jj in range(bj0, bj1):
+            y = oy + jj * dy
+            for ii in range(bi0, bi1):
+                x = ox + ii * dx
+                nbuf[kk - bk0, jj - bj0, ii - bi0] = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
     it = 0
     converged = False
     while True:
@@ -149,7 +171,10 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                         continue
                     r = math.sqrt(r2)
                     m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz))
-                    pn = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
+                    if bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1:
+                        pn = nbuf[kk - bk0, jj - bj0, ii - bi0]
+                    else:
+                        pn = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
                     fluid = 1.0 - m - pn
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid
