@@ -201,91 +201,100 @@ def bead_coverage(P, centres, radii, slab_start, slab_beads, origin, spacing,
     Voxels wholly inside a bead are set without any integral; voxels wholly
     outside are skipped.
     """
-    nz, ny, nx = P.shape
+    for k in prange(P.shape[0]):
+        brk = np.empty(18)
+        _coverage_slice(P[k], k, centres, radii, slab_start, slab_beads, origin, spacing,
+                        gl_nodes, gl_weights, cue_level, cue_fraction, brk)
+
+
+@njit(cache=True)
+def _coverage_slice(S, k, centres, radii, slab_start, slab_beads, origin, spacing,
+                    gl_nodes, gl_weights, cue_level, cue_fraction, brk):
+    """Coverage of slice k into the (Y, X) array S (see :func:`bead_coverage`)."""
+    ny, nx = S.shape
     oz, oy, ox = origin[0], origin[1], origin[2]
     dz, dy, dx = spacing[0], spacing[1], spacing[2]
     inv_vol = 1.0 / (dx * dy * dz)
     inv_area = 1.0 / (dx * dy)
-    for k in prange(nz):
-        brk = np.empty(18)
-        z0 = oz + (k - 0.5) * dz
-        z1 = z0 + dz
-        zmid = oz + k * dz
+    z0 = oz + (k - 0.5) * dz
+    z1 = z0 + dz
+    zmid = oz + k * dz
+    for m in range(slab_start[k], slab_start[k + 1]):
+        b = slab_beads[m]
+        zc = centres[b, 0]
+        yc = centres[b, 1]
+        xc = centres[b, 2]
+        R = radii[b]
+        R2 = R * R
+        za = max(z0, zc - R) - zc
+        zb = min(z1, zc + R) - zc
+        if zb <= za:
+            continue
+        dzf2 = max((z0 - zc) ** 2, (z1 - zc) ** 2)
+        dzn2 = 0.0 if z0 <= zc <= z1 else min((z0 - zc) ** 2, (z1 - zc) ** 2)
+        j_lo = max(0, int(math.ceil((yc - R - oy) / dy - 0.5)))
+        j_hi = min(ny - 1, int(math.floor((yc + R - oy) / dy + 0.5)))
+        for j in range(j_lo, j_hi + 1):
+            y0 = oy + (j - 0.5) * dy - yc
+            y1 = y0 + dy
+            dyf2 = max(y0 * y0, y1 * y1)
+            dyn2 = 0.0 if y0 <= 0.0 <= y1 else min(y0 * y0, y1 * y1)
+            near2 = dzn2 + dyn2
+            if near2 >= R2:
+                continue
+            xr = math.sqrt(R2 - near2)
+            far2 = dzf2 + dyf2
+            xin = math.sqrt(R2 - far2) if far2 < R2 else -1.0
+            i_lo = max(0, int(math.ceil((xc - xr - ox) / dx - 0.5)))
+            i_hi = min(nx - 1, int(math.floor((xc + xr - ox) / dx + 0.5)))
+            for i in range(i_lo, i_hi + 1):
+                x0 = ox + (i - 0.5) * dx - xc
+                x1 = x0 + dx
+                if max(-x0, x1) <= xin:
+                    S[j, i] += 1.0
+                    continue
+                # integrate along the axis most parallel to the surface here (fewest break
+                # points); the sphere is symmetric, so only the roles of the axes change
+                sx = abs(x0 + 0.5 * dx) * dx / min(dy, dz)
+                sy = abs(y0 + 0.5 * dy) * dy / min(dx, dz)
+                sz = abs(0.5 * (z0 + z1) - zc) * dz / min(dx, dy)
+                if sz <= sx and sz <= sy:
+                    vol = voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk)
+                elif sx <= sy:
+                    vol = voxel_integral(y0, y1, za, zb, max(x0, -R), min(x1, R), R, gl_nodes, gl_weights, brk)
+                else:
+                    vol = voxel_integral(x0, x1, za, zb, max(y0, -R), min(y1, R), R, gl_nodes, gl_weights, brk)
+                S[j, i] += vol * inv_vol
+    if cue_level != 0.0:
         for m in range(slab_start[k], slab_start[k + 1]):
             b = slab_beads[m]
             zc = centres[b, 0]
+            R = radii[b]
+            h = zmid - zc
+            if h <= 0.0 or h >= R:
+                continue  # centre above the mid-plane (stays black) or plane misses it
+            ri = cue_fraction * math.sqrt(R * R - h * h)
             yc = centres[b, 1]
             xc = centres[b, 2]
-            R = radii[b]
-            R2 = R * R
-            za = max(z0, zc - R) - zc
-            zb = min(z1, zc + R) - zc
-            if zb <= za:
-                continue
-            dzf2 = max((z0 - zc) ** 2, (z1 - zc) ** 2)
-            dzn2 = 0.0 if z0 <= zc <= z1 else min((z0 - zc) ** 2, (z1 - zc) ** 2)
-            j_lo = max(0, int(math.ceil((yc - R - oy) / dy - 0.5)))
-            j_hi = min(ny - 1, int(math.floor((yc + R - oy) / dy + 0.5)))
+            j_lo = max(0, int(math.ceil((yc - ri - oy) / dy - 0.5)))
+            j_hi = min(ny - 1, int(math.floor((yc + ri - oy) / dy + 0.5)))
+            i_lo = max(0, int(math.ceil((xc - ri - ox) / dx - 0.5)))
+            i_hi = min(nx - 1, int(math.floor((xc + ri - ox) / dx + 0.5)))
             for j in range(j_lo, j_hi + 1):
                 y0 = oy + (j - 0.5) * dy - yc
-                y1 = y0 + dy
-                dyf2 = max(y0 * y0, y1 * y1)
-                dyn2 = 0.0 if y0 <= 0.0 <= y1 else min(y0 * y0, y1 * y1)
-                near2 = dzn2 + dyn2
-                if near2 >= R2:
-                    continue
-                xr = math.sqrt(R2 - near2)
-                far2 = dzf2 + dyf2
-                xin = math.sqrt(R2 - far2) if far2 < R2 else -1.0
-                i_lo = max(0, int(math.ceil((xc - xr - ox) / dx - 0.5)))
-                i_hi = min(nx - 1, int(math.floor((xc + xr - ox) / dx + 0.5)))
                 for i in range(i_lo, i_hi + 1):
                     x0 = ox + (i - 0.5) * dx - xc
-                    x1 = x0 + dx
-                    if max(-x0, x1) <= xin:
-                        P[k, j, i] += 1.0
-                        continue
-                    # integrate along the axis most parallel to the surface here (fewest break
-                    # points); the sphere is symmetric, so only the roles of the axes change
-                    sx = abs(x0 + 0.5 * dx) * dx / min(dy, dz)
-                    sy = abs(y0 + 0.5 * dy) * dy / min(dx, dz)
-                    sz = abs(0.5 * (z0 + z1) - zc) * dz / min(dx, dy)
-                    if sz <= sx and sz <= sy:
-                        vol = voxel_integral(x0, x1, y0, y1, za, zb, R, gl_nodes, gl_weights, brk)
-                    elif sx <= sy:
-                        vol = voxel_integral(y0, y1, za, zb, max(x0, -R), min(x1, R), R, gl_nodes, gl_weights, brk)
-                    else:
-                        vol = voxel_integral(x0, x1, za, zb, max(y0, -R), min(y1, R), R, gl_nodes, gl_weights, brk)
-                    P[k, j, i] += vol * inv_vol
-        if cue_level != 0.0:
-            for m in range(slab_start[k], slab_start[k + 1]):
-                b = slab_beads[m]
-                zc = centres[b, 0]
-                R = radii[b]
-                h = zmid - zc
-                if h <= 0.0 or h >= R:
-                    continue  # centre above the mid-plane (stays black) or plane misses it
-                ri = cue_fraction * math.sqrt(R * R - h * h)
-                yc = centres[b, 1]
-                xc = centres[b, 2]
-                j_lo = max(0, int(math.ceil((yc - ri - oy) / dy - 0.5)))
-                j_hi = min(ny - 1, int(math.floor((yc + ri - oy) / dy + 0.5)))
-                i_lo = max(0, int(math.ceil((xc - ri - ox) / dx - 0.5)))
-                i_hi = min(nx - 1, int(math.floor((xc + ri - ox) / dx + 0.5)))
-                for j in range(j_lo, j_hi + 1):
-                    y0 = oy + (j - 0.5) * dy - yc
-                    for i in range(i_lo, i_hi + 1):
-                        x0 = ox + (i - 0.5) * dx - xc
-                        a = disc_rect_area(x0, x0 + dx, y0, y0 + dy, ri) * inv_area
-                        if a > 0.0:
-                            P[k, j, i] -= cue_level * a
-        for j in range(ny):
-            for i in range(nx):
-                v = P[k, j, i]
-                if v > 1.0:
-                    P[k, j, i] = 1.0
-                elif v < 0.0:
-                    P[k, j, i] = 0.0
+                    a = disc_rect_area(x0, x0 + dx, y0, y0 + dy, ri) * inv_area
+                    if a > 0.0:
+                        S[j, i] -= cue_level * a
+    for j in range(ny):
+        for i in range(nx):
+            v = S[j, i]
+            if v > 1.0:
+                S[j, i] = 1.0
+            elif v < 0.0:
+                S[j, i] = 0.0
+
 
 @njit(cache=True, parallel=True)
 def wall_coverage(G, origin_yx, spacing_yx, axis_yx, radius):
@@ -333,53 +342,86 @@ def shade_and_blur_x(P, G, illum_z, lat_y, lat_x, lat_amp, bead_level, kern):
     are dark.  ``kern`` (odd length 2r + 1, sums to one) of length 1 means
     no blur.
     """
-    nz, ny, nx = P.shape
+    nk = kern.shape[0]
+    for k in prange(P.shape[0]):
+        row = np.empty(P.shape[2] + nk, dtype=np.float32)
+        _shade_blur_x_slice(P[k], G, illum_z[k], lat_y, lat_x, lat_amp, bead_level, kern, row)
+
+
+@njit(cache=True)
+def _shade_blur_x_slice(S, G, iz, lat_y, lat_x, lat_amp, bead_level, kern, row):
+    """Shade one (Y, X) slice and blur its rows along x (see :func:`shade_and_blur_x`)."""
+    ny, nx = S.shape
     nk = kern.shape[0]
     r = nk // 2
-    for k in prange(nz):
-        row = np.empty(nx + 2 * r, dtype=np.float32)
-        iz = illum_z[k]
-        for j in range(ny):
-            lj = lat_amp * lat_y[j]
+    for j in range(ny):
+        lj = lat_amp * lat_y[j]
+        for i in range(nx):
+            d = S[j, i] + G[j, i]
+            if d > 1.0:
+                d = 1.0
+            row[i + r] = iz * (1.0 + lj * lat_x[i]) * (1.0 - (1.0 - bead_level) * d)
+        if r == 0:
             for i in range(nx):
-                d = P[k, j, i] + G[j, i]
-                if d > 1.0:
-                    d = 1.0
-                row[i + r] = iz * (1.0 + lj * lat_x[i]) * (1.0 - (1.0 - bead_level) * d)
-            if r == 0:
-                for i in range(nx):
-                    P[k, j, i] = row[i]
-                continue
-            for t in range(r):
-                row[t] = row[_reflect(t - r, nx) + r]
-                row[nx + r + t] = row[_reflect(nx + t, nx) + r]
+                S[j, i] = row[i]
+            continue
+        for t in range(r):
+            row[t] = row[_reflect(t - r, nx) + r]
+            row[nx + r + t] = row[_reflect(nx + t, nx) + r]
+        for i in range(nx):
+            S[j, i] = 0.0
+        for t in range(nk):
+            w = kern[t]
             for i in range(nx):
-                P[k, j, i] = 0.0
-            for t in range(nk):
-                w = kern[t]
-                for i in range(nx):
-                    P[k, j, i] += w * row[i + t]
+                S[j, i] += w * row[i + t]
 
 
 @njit(cache=True, parallel=True)
 def blur_y(A, kern):
     """Convolve along y in place with reflect edges (kern of odd length, normalised)."""
-    nz, ny, nx = A.shape
+    for k in prange(A.shape[0]):
+        buf = np.empty((A.shape[1], A.shape[2]), dtype=np.float32)
+        _blur_y_slice(A[k], kern, buf)
+
+
+@njit(cache=True)
+def _blur_y_slice(S, kern, buf):
+    """Blur one (Y, X) slice along y in place, ``buf`` (Y, X) scratch."""
+    ny, nx = S.shape
     nk = kern.shape[0]
     r = nk // 2
+    for j in range(ny):
+        for i in range(nx):
+            buf[j, i] = 0.0
+        for t in range(nk):
+            jj = _reflect(j + t - r, ny)
+            w = kern[t]
+            for i in range(nx):
+                buf[j, i] += w * S[jj, i]
+    for j in range(ny):
+        for i in range(nx):
+            S[j, i] = buf[j, i]
+
+
+@njit(cache=True, parallel=True)
+def coverage_shade_blur_xy(P, G, centres, radii, slab_start, slab_beads, origin, spacing, gl_nodes, gl_weights,
+                           cue_level, cue_fraction, illum_z, lat_y, lat_x, lat_amp, bead_level, kx, ky):
+    """Fused :func:`bead_coverage`, :func:`shade_and_blur_x` and :func:`blur_y`, one slice at a time.
+
+    Each slice stays in cache from its coverage to its blurred fluorescence;
+    the result equals the three kernels run one after the other.
+    """
+    nz, ny, nx = P.shape
     for k in prange(nz):
+        brk = np.empty(18)
+        row = np.empty(nx + kx.shape[0], dtype=np.float32)
         buf = np.empty((ny, nx), dtype=np.float32)
-        for j in range(ny):
-            for i in range(nx):
-                buf[j, i] = 0.0
-            for t in range(nk):
-                jj = _reflect(j + t - r, ny)
-                w = kern[t]
-                for i in range(nx):
-                    buf[j, i] += w * A[k, jj, i]
-        for j in range(ny):
-            for i in range(nx):
-                A[k, j, i] = buf[j, i]
+        S = P[k]
+        _coverage_slice(S, k, centres, radii, slab_start, slab_beads, origin, spacing,
+                        gl_nodes, gl_weights, cue_level, cue_fraction, brk)
+        _shade_blur_x_slice(S, G, illum_z[k], lat_y, lat_x, lat_amp, bead_level, kx, row)
+        if ky.shape[0] > 1:
+            _blur_y_slice(S, ky, buf)
 
 
 @njit(cache=True, parallel=True)
@@ -594,26 +636,67 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
         lam = np.empty(nx)
         cnt = np.empty(nx)
         for j in range(ny):
-            mrow = M[k, j]
-            orow = out[k, j]
+            _detect_row(M[k, j], out[k, j], k * ny + j, key, photons, background, gain, read_noise, offset, vmax,
+                        noise, rounding, logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt)
+
+
+@njit(cache=True)
+def _detect_row(mrow, orow, row_index, key, photons, background, gain, read_noise, offset, vmax, noise, rounding,
+                logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt):
+    """Detector on one image row (see :func:`detect`); ``lam``, ``cnt`` scratch of the row length."""
+    nx = mrow.shape[0]
+    for i in range(nx):
+        lam[i] = photons * (mrow[i] + background)
+    if noise:
+        # one stream per row: reproducible whatever the number of threads
+        state = _mix(key ^ (np.uint64(row_index + 1) * _GOLDEN))
+        for i in range(nx):
+            n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, scale, G)
+            cnt[i] = n
+        if read_noise > 0.0:
             for i in range(nx):
-                lam[i] = photons * (mrow[i] + background)
-            if noise:
-                # one stream per row: reproducible whatever the number of threads
-                state = _mix(key ^ (np.uint64(k * ny + j + 1) * _GOLDEN))
+                g, state = _normal(state, kn, wn, fn)
+                cnt[i] += read_noise * g
+    else:
+        for i in range(nx):
+            cnt[i] = lam[i]
+    for i in range(nx):
+        v = offset + gain * cnt[i]
+        if rounding:
+            v = math.floor(v + 0.5)
+        v = min(max(v, 0.0), vmax)
+        orow[i] = v
+
+
+@njit(cache=True, parallel=True)
+def blur_z_detect(A, out, k_lo, kern, key, photons, background, gain, read_noise, offset, vmax, noise, rounding,
+                  logfact, cdf, off, length, guide, scale, G, kn, wn, fn):
+    """Fused :func:`blur_z` and :func:`detect`: out[k] is the detected slice ``k_lo + k`` of A blurred along z.
+
+    Works on one (Z, X) plane per y row, so each plane is blurred and
+    detected while in cache.  The noise streams are those of :func:`detect`
+    on ``A[k_lo:k_lo + len(out)]``: the result is identical.
+    """
+    nz, ny, nx = A.shape
+    no = out.shape[0]
+    nk = kern.shape[0]
+    r = nk // 2
+    for j in prange(ny):
+        buf = np.empty(nx, dtype=np.float32)
+        lam = np.empty(nx)
+        cnt = np.empty(nx)
+        for ko in range(no):
+            k = k_lo + ko
+            if nk > 1:
                 for i in range(nx):
-                    n, state = poisson_split(lam[i], state, logfact, cdf, off, length, guide, scale, G)
-                    cnt[i] = n
-                if read_noise > 0.0:
+                    buf[i] = 0.0
+                for t in range(nk):
+                    kk = _reflect(k + t - r, nz)
+                    w = kern[t]
                     for i in range(nx):
-                        g, state = _normal(state, kn, wn, fn)
-                        cnt[i] += read_noise * g
+                        buf[i] += w * A[kk, j, i]
             else:
                 for i in range(nx):
-                    cnt[i] = lam[i]
-            for i in range(nx):
-                v = offset + gain * cnt[i]
-                if rounding:
-                    v = math.floor(v + 0.5)
-                v = min(max(v, 0.0), vmax)
-                orow[i] = v
+                    buf[i] = A[k, j, i]
+            _detect_row(buf, out[ko, j], ko * ny + j, key, photons, background, gain, read_noise, offset, vmax,
+                        noise, rounding, logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt)

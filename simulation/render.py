@@ -636,7 +636,7 @@ def _stream_key(seed: int, tap: int) -> np.uint64:
 # ============================================================================ one image
 def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *, image_index: int = 0,
                  tap: int = 0, container_axis_yx_um=None, check: bool = True,
-                 timings: dict | None = None) -> np.ndarray:
+                 timings: dict | None = None, _fused: bool = True) -> np.ndarray:
     """Render one stack (Z, Y, X) or, with ``params.section_z_um``, one section (Y, X).
 
     Parameters
@@ -661,7 +661,8 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         Refuse NaN positions and overlapping beads (done once per tap by
         :func:`render_sequence`).
     timings : dict, optional
-        Filled with the seconds spent in each stage (geometry, shade_psf, detector).
+        Filled with the seconds spent in each stage (prepare; geometry with
+        shading and the x-y blur; z blur with the detector).
 
     Returns
     -------
@@ -687,42 +688,55 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
     hi = lo + np.array(shape) * np.array(spacing)
     keep = np.all((centres + radii[:, None] > lo) & (centres - radii[:, None] < hi), axis=1)
     centres, radii = centres[keep], radii[keep]
-    P = render_coverage(centres, radii, shape, origin, spacing, quadrature=params.quadrature,
-                        cue_level=params.cue_level, cue_radius_fraction=params.cue_radius_fraction)
     G = np.zeros((ny, nx), np.float32)
     if params.container_diameter_um is not None:
         axis = params.container_axis_yx_um or container_axis_yx_um or window_centre_yx(window)
         K.wall_coverage(G, np.array(origin[1:], np.float64), np.array(spacing[1:], np.float64),
                         np.array(axis, np.float64), 0.5 * params.container_diameter_um)
-    t1 = clock()
     zc = origin[0] + spacing[0] * np.arange(nz)
     illum_z = np.full(nz, (1.0 - params.bleach_per_image) ** image_index)
     if params.attenuation_length_um is not None:
         illum_z *= np.exp(-(zc - params.floor_z_um) / params.attenuation_length_um)
+    illum_z = illum_z.astype(np.float32)
     per = 2 * math.pi / params.lateral_period_um
     lat_y = np.cos(per * (origin[1] + spacing[1] * np.arange(ny)) + params.lateral_phase[0]).astype(np.float32)
     lat_x = np.cos(per * (origin[2] + spacing[2] * np.arange(nx)) + params.lateral_phase[1]).astype(np.float32)
     sxy, sz = params.psf_sigmas_um
     kx = gaussian_kernel(sxy / spacing[2], params.psf_truncate)
     ky = gaussian_kernel(sxy / spacing[1], params.psf_truncate)
-    kz = gaussian_kernel(sz / spacing[0], params.psf_truncate)
-    K.shade_and_blur_x(P, G, illum_z.astype(np.float32), lat_y, lat_x, np.float32(params.lateral_amplitude),
-                       np.float32(params.bead_level), kx)
-    if len(ky) > 1:
-        K.blur_y(P, ky)
-    if len(kz) > 1 and nz > 1:
-        K.blur_z(P, kz)
-    if params.section_z_um is not None:
-        P = P[nz // 2: nz // 2 + 1]
-    t2 = clock()
-    out = np.empty(P.shape, _DTYPES[params.dtype])
-    tables = _poisson_tables(params.photons * (float(P.max(initial=0.0)) + params.background) if params.noise
-                             else 1.0)
-    K.detect(P, out, _stream_key(params.seed, tap), float(params.photons), float(params.background),
-             float(params.gain), float(params.read_noise_e), float(params.offset_adu), params.vmax,
-             bool(params.noise), params.dtype != "float32", _LOGFACT, *tables, _GUIDE, *_ziggurat())
+    kz = gaussian_kernel(sz / spacing[0], params.psf_truncate) if nz > 1 else np.ones(1, np.float32)
+    amp, level = np.float32(params.lateral_amplitude), np.float32(params.bead_level)
+    k_lo = nz // 2 if params.section_z_um is not None else 0
+    out = np.empty((1 if params.section_z_um is not None else nz, ny, nx), _DTYPES[params.dtype])
+    # brightest possible signal (blur kernels are normalised): sizes the Poisson tables
+    m_max = float(illum_z.max()) * (1.0 + params.lateral_amplitude) * max(1.0, params.bead_level)
+    tables = _poisson_tables(params.photons * (m_max + params.background) if params.noise else 1.0)
+    det = (_stream_key(params.seed, tap), float(params.photons), float(params.background), float(params.gain),
+           float(params.read_noise_e), float(params.offset_adu), params.vmax, bool(params.noise),
+           params.dtype != "float32", _LOGFACT, *tables, _GUIDE, *_ziggurat())
+    start, beads = _slab_lists(centres, radii, nz, float(origin[0]), float(spacing[0]))
+    gx, gw = _gl(params.quadrature)
+    P = np.zeros(shape, np.float32)
+    t1 = clock()
+    if _fused:
+        K.coverage_shade_blur_xy(P, G, centres, radii, start, beads, np.asarray(origin, np.float64),
+                                 np.asarray(spacing, np.float64), gx, gw, float(params.cue_level),
+                                 float(params.cue_radius_fraction), illum_z, lat_y, lat_x, amp, level, kx, ky)
+        t2 = clock()
+        K.blur_z_detect(P, out, k_lo, kz, *det)
+    else:  # the same model stage by stage (kept as the reference of the fused kernels)
+        K.bead_coverage(P, centres, radii, start, beads, np.asarray(origin, np.float64),
+                        np.asarray(spacing, np.float64), gx, gw, float(params.cue_level),
+                        float(params.cue_radius_fraction))
+        K.shade_and_blur_x(P, G, illum_z, lat_y, lat_x, amp, level, kx)
+        if len(ky) > 1:
+            K.blur_y(P, ky)
+        t2 = clock()
+        if len(kz) > 1:
+            K.blur_z(P, kz)
+        K.detect(P[k_lo:k_lo + out.shape[0]], out, *det)
     if timings is not None:
-        timings.update(geometry=t1 - t0, shade_psf=t2 - t1, detector=clock() - t2)
+        timings.update(prepare=t1 - t0, geometry_psf_xy=t2 - t1, psf_z_detector=clock() - t2)
     return out[0] if params.section_z_um is not None else out
 
 

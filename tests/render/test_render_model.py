@@ -174,3 +174,14 @@ def test_psf_from_optics_parameters_drive_the_blur(beads):
 
     with pytest.raises(ParameterError, match="na"):
         RenderParams.preset("ideal", psf_na=2.0)
+
+
+@pytest.mark.parametrize("preset", ["ideal", "realistic", "lowsnr", "section"])
+def test_fused_kernels_equal_stage_by_stage(beads, preset):
+    c, r = beads
+    p = RenderParams.preset(preset, container_axis_yx_um=(720.0, 900.0), container_diameter_um=1300.0,
+                            attenuation_length_um=3000.0, cue_level=0.4, section_z_um=None if preset != "section"
+                            else 200.0)
+    a = render_image(c, r, p, WIN, tap=3, image_index=1)
+    b = render_image(c, r, p, WIN, tap=3, image_index=1, _fused=False)
+    assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
