@@ -157,6 +157,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     if scene.z_floor_um is None:
         scene.z_floor_um = find_floor(norm, inside, voxel_um=voxel_um, origin_um=origin_um)
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
+    wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
     sxy0, sz0 = effective_sigmas(psf or (voxel_um[0], voxel_um[2]), voxel_um)
 
     if cold:
@@ -170,7 +171,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
             psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise)
         scene.psf_sigma_um = tuple(psf)
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
-                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise)
+                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall)
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         return TapResult(df, "cold", n_refit=len(seeds), scene=scene)
@@ -180,7 +181,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
-    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise)
+    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall)
     res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
 
@@ -206,7 +207,8 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     res = _subset(res, ok)
     n_slices = n_slices[ok]
     # unexplained dark matter: dark in the image, not dark in the model of the kept beads
-    P = model_image(img.shape, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf)
+    P = model_image(img.shape, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
+                    wall=wall)
     seeds = _unexplained_seeds(norm, P, inside, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
                                min_fraction=config.min_visible)
     n_new = len(seeds)

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "model_image", "image_noise"]
+__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "model_image", "image_noise",
+           "wall_darkness"]
 
 
 def effective_sigmas(psf_sigma_um, voxel_um) -> tuple[float, float]:
@@ -178,7 +179,7 @@ def _fit_noise(lv, rs, factor):
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
-                 active=None, noise=None, roi_pad_um: float | None = None) -> RefineResult:
+                 active=None, noise=None, roi_pad_um: float | None = None, wall=None) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -211,6 +212,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     roi_pad_um : float, optional
         Each bead is fitted on the voxels within R + ``roi_pad_um`` of its
         centre; default 3.5 blur widths plus half a voxel.
+    wall : (axis_yx_um, diameter_um), optional
+        The container: the dark glass outside it is part of the model, so beads
+        touching the wall are not pulled towards it.
 
     Returns
     -------
@@ -232,8 +236,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     cov = np.zeros((n, K.NPAR, K.NPAR))
     stats = np.zeros((n, 4))
     v0, v1 = image_noise(img) if noise is None else (float(noise[0]), float(noise[1]))
+    wall_dark = None if wall is None else wall_darkness(img.shape[1:], origin[1:], voxel[1:], wall, sxy)
     for sweep in range(max(1, n_sweeps)):
-        pall = np.zeros(img.shape, np.float64)
+        pall = np.zeros(img.shape, np.float64) if wall_dark is None else np.repeat(wall_dark[None], img.shape[0], 0)
         K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
         K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, fit_radius,
                     v0, v1, p, cov, stats)
@@ -247,12 +252,26 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
                         (v0, v1))
 
 
-def model_image(shape, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0)):
-    """Dark-fraction image sum_j m_j of the model (1 inside beads, 0 in the fluid)."""
+def wall_darkness(shape_yx, origin_yx, voxel_yx, wall, sigma_xy_um) -> np.ndarray:
+    """Dark fraction (Y, X) of the glass outside a cylinder wall blurred by the lateral PSF."""
+    from scipy.special import erfc
+
+    (ay, ax), diameter = wall
+    y = origin_yx[0] + voxel_yx[0] * np.arange(shape_yx[0])
+    x = origin_yx[1] + voxel_yx[1] * np.arange(shape_yx[1])
+    rho = np.hypot(y[:, None] - ay, x[None, :] - ax)
+    return 0.5 * erfc((0.5 * diameter - rho) / (np.sqrt(2.0) * max(sigma_xy_um, 1e-9)))
+
+
+def model_image(shape, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
+                wall=None):
+    """Dark-fraction image sum_j m_j of the model (1 inside beads, 0 in the fluid), plus the wall's glass."""
     from . import _kernels as K
 
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
     out = np.zeros(tuple(int(s) for s in shape), np.float64)
+    if wall is not None:
+        out += wall_darkness(out.shape[1:], origin_um[1:], voxel_um[1:], wall, sxy)[None]
     K.render_model(np.asarray(shape, np.int64), np.asarray(origin_um, np.float64), np.asarray(voxel_um, np.float64),
                    np.ascontiguousarray(np.asarray(centres_um, np.float64).reshape(-1, 3)),
                    np.ascontiguousarray(np.asarray(radii_um, np.float64).reshape(-1)), sxy, sz,

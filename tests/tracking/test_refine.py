@@ -78,3 +78,20 @@ def test_noisy_fits_are_unbiased_and_their_sigmas_calibrated():
     assert np.all(np.concatenate(sigs) < 0.2)            # micrometres: ~0.0003 D at this SNR
     assert 0.7 < z.std() < 1.35                            # calibrated
     assert abs(z.mean()) < 3 * z.std() / np.sqrt(z.size)   # unbiased
+
+
+def test_beads_touching_the_container_wall_are_not_pulled_by_it():
+    from tracking.refine import wall_darkness
+
+    shape, origin = (40, 110, 110), (0.0, 0.0, 0.0)
+    wall = ((660.0, 2100.0), 3000.0)        # axis to the right: the wall crosses the field at x = 600 um
+    c = np.array([[480.0, 660.0, 905.0]])   # inside, its surface 5 um from the wall
+    P = model_image(shape, c, [R], voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, wall=wall)
+    assert P[:, 55, 0].min() > 0.99         # beyond the wall: glass, dark
+    img = 100 + 200 * np.clip(1 - P, 0, 1)
+    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_sweeps=2, noise=(4.0, 2.0))
+    good = refine_stack(img, c + 5, [295.0], wall=wall, **kw)
+    bad = refine_stack(img, c + 5, [295.0], **kw)
+    assert np.abs(good.centres - c).max() < 0.01
+    assert np.abs(bad.centres - c).max() > 0.5   # the unmodelled glass biases the centre
+    assert wall_darkness((3, 3), (0, 0), (1, 1), ((0.0, 0.0), 100.0), 1.0).max() < 1e-6
