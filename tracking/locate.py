@@ -49,6 +49,7 @@ class TapResult:
     n_lost: int = 0                 # warm beads dropped
     skipped_fraction: float = 0.0   # fraction of the cold-tap work a warm tap did not do
     scene: SceneInfo = field(default_factory=SceneInfo)
+    timings: dict = field(default_factory=dict)  # seconds per stage
 
 
 def _grid(shape, origin, voxel):
@@ -138,6 +139,16 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     -------
     TapResult
     """
+    import time
+
+    clock = [time.perf_counter()]
+    timings: dict = {}
+
+    def lap(name):
+        now = time.perf_counter()
+        timings[name] = timings.get(name, 0.0) + now - clock[0]
+        clock[0] = now
+
     img = np.asarray(image)
     if img.ndim != 3:
         raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tracking.section")
@@ -154,6 +165,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         from .refine import image_noise
 
         scene.noise = image_noise(img, lv.dark)
+    lap("normalise")
     if scene.z_floor_um is None:
         scene.z_floor_um = find_floor(norm, inside, voxel_um=voxel_um, origin_um=origin_um)
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
@@ -163,18 +175,22 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     if cold:
         seeds, peak = seed_beads(norm, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
                                  inside=inside, min_fraction=config.min_visible)
+        lap("seeds")
         if len(seeds) == 0:
-            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene)
+            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene, timings=timings)
         centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
                                                  sigma_z_um=sz0, pad_um=3 * sxy0)
+        lap("heights")
         if psf is None:
             psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise)
         scene.psf_sigma_um = tuple(psf)
+        lap("psf")
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
                            n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall)
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
-        return TapResult(df, "cold", n_refit=len(seeds), scene=scene)
+        lap("refine")
+        return TapResult(df, "cold", n_refit=len(seeds), scene=scene, timings=timings)
 
     # ---- warm start: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained
     psf, noise = scene.psf_sigma_um, scene.noise
@@ -184,6 +200,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall)
     res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
+    lap("warm_refine")
 
     def judge(r):
         moved = np.linalg.norm(r.centres - c0, axis=1)
@@ -202,6 +219,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         res = res2
         n_refit += int(near.sum())
         plausible, misfit, moved = judge(res)
+        lap("suspicious_refit")
     ok = plausible & ~misfit & (moved < 0.5 * radius_um)
     n_lost = int((~ok).sum())
     res = _subset(res, ok)
@@ -211,6 +229,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                     wall=wall)
     seeds = _unexplained_seeds(norm, P, inside, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
                                min_fraction=config.min_visible)
+    lap("unexplained")
     n_new = len(seeds)
     if n_new:
         sxy, sz = effective_sigmas(psf, voxel_um)
@@ -231,10 +250,12 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         n_refit += int(near.sum())
         keep = _plausible(res, radius_um, lo, hi)
         res, n_slices = _subset(res, keep), n_slices[keep]
+        lap("new_refit")
     df = _table(res, res.centres, res.radii, n_slices, lo, hi)
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
     skipped = 1.0 - n_new / max(len(df), 1)
-    return TapResult(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped, scene=scene)
+    return TapResult(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped, scene=scene,
+                     timings=timings)
 
 
 def _around(centres, focus, radius):

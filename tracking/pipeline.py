@@ -281,7 +281,7 @@ class _BlockRunner:
         info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit,
                 "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
                 "shift_z_um": float(shift[0]), "shift_y_um": float(shift[1]), "shift_x_um": float(shift[2]),
-                "seconds": time.perf_counter() - t0, "scene": _scene_dict(res.scene)}
+                "seconds": time.perf_counter() - t0, "stage_seconds": res.timings, "scene": _scene_dict(res.scene)}
         with atomic_path(part) as tmp:
             beads.to_parquet(tmp, index=False)
         atomic_write_text(part.with_suffix(".json"), json.dumps(info))
