@@ -294,7 +294,12 @@ def _prev_levels(prev):
 
 
 def _unexplained_seeds(norm, P, inside, *, voxel_um, origin_um, radius_um, min_fraction):
-    """Seeds in dark regions the model does not explain; the distance transform runs only on their bounding box."""
+    """Seeds in dark regions the model does not explain.
+
+    Each connected unexplained region is seeded on its own bounding box (plus a
+    bead's margin), so a warm tap with a few jumps never pays for a
+    distance transform of the whole stack.
+    """
     from scipy import ndimage as ndi
 
     U = (norm < 0.5) & (P < 0.1)
@@ -304,16 +309,32 @@ def _unexplained_seeds(norm, P, inside, *, voxel_um, origin_um, radius_um, min_f
     bead_vox = (4 / 3) * math.pi * radius_um**3 / float(np.prod(voxel_um))
     if U.sum() < 0.05 * bead_vox:
         return np.zeros((0, 3))
-    idx = np.argwhere(U)
+    lab, n = ndi.label(U)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)
     pad = np.ceil(1.2 * radius_um / np.asarray(voxel_um)).astype(int)
-    k0 = np.maximum(idx.min(0) - pad, 0)
-    k1 = np.minimum(idx.max(0) + pad + 1, norm.shape)
-    sl = tuple(slice(a, b) for a, b in zip(k0, k1))
-    sub = np.where(P[sl] < 0.5, norm[sl], 1.0).astype(np.float32)
-    org = tuple(o + k * v for o, k, v in zip(origin_um, k0, voxel_um))
-    seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=org, radius_um=radius_um,
-                          inside=None if inside is None else inside[sl[1:]], min_fraction=min_fraction)
-    return seeds
+    found = []
+    for k, sl in enumerate(ndi.find_objects(lab), start=1):
+        if sl is None or sizes[k] < 0.05 * bead_vox:
+            continue
+        k0 = np.maximum([s.start for s in sl] - pad, 0)
+        k1 = np.minimum([s.stop for s in sl] + pad, norm.shape)
+        box = tuple(slice(a, b) for a, b in zip(k0, k1))
+        sub = np.where(P[box] < 0.5, norm[box], 1.0).astype(np.float32)
+        org = tuple(o + i * v for o, i, v in zip(origin_um, k0, voxel_um))
+        seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=org, radius_um=radius_um,
+                              inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
+        found.extend(seeds)
+    if not found:
+        return np.zeros((0, 3))
+    found = np.array(found)
+    # regions seeded twice (overlapping boxes) give the same bead twice: keep one
+    from scipy.spatial import cKDTree
+
+    keep = np.ones(len(found), bool)
+    for i, j in sorted(cKDTree(found).query_pairs(0.8 * radius_um)):
+        if keep[i] and keep[j]:
+            keep[j] = False
+    return found[keep]
 
 
 def _subset(res, keep):
