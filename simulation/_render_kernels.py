@@ -21,6 +21,8 @@ __all__ = [
     "blur_y",
     "blur_z",
     "detect",
+    "coverage_shade_blur_xy",
+    "blur_z_detect",
     "poisson_sample",
     "poisson_split",
     "ziggurat_tables",

@@ -14,7 +14,19 @@ gain and offset, rounds, and saturates.
 
 Public entry points: :class:`RenderParams` (presets ``ideal``, ``realistic``,
 ``lowsnr``, ``section``), :class:`Window`, :func:`render_image`,
-:func:`load_positions` and :func:`render_sequence`.
+:func:`load_positions` and :func:`render_sequence`; ``tapjump render`` on the
+command line and ``tapjump bench render`` for the speed figures.
+
+Where the time goes (numba kernels in :mod:`simulation._render_kernels`):
+the geometry visits only each bead's bounding box, sets voxels wholly inside
+a bead without any integral and integrates only the voxels its surface
+crosses (see :func:`render_coverage` for the error bound); shading and the
+x-y blur run on each slice while it is in cache, the z blur and the detector
+on each (Z, X) plane.  Noise comes from counter-based splitmix64 streams, one
+per image row, so a seed gives the same bytes whatever the thread count.
+Shot noise is exact Poisson (tabulated inversion every 1/16 photon plus a
+Poisson remainder; PTRS rejection above the tables), read noise a ziggurat
+normal.
 """
 
 from __future__ import annotations
