@@ -89,11 +89,14 @@ def _solve_damped(A, g, lam):
 
 @njit(cache=True)
 def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
-             fit_radius, v0, v1, p_out, cov_out, stats_out):
+             free, inner_excl, v0, v1, p_out, cov_out, stats_out):
     """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4).
 
     ``pall`` is the model's total dark fraction of all beads at their input
     parameters; the neighbours' part is ``pall`` minus bead k's own input term.
+    ``free`` marks the parameters that are fitted (the others keep their input
+    values); voxels closer to the bead's axis than ``inner_excl`` times its
+    apparent radius in their slice are left out (the lower-layer cue of sections).
     """
     nz, ny, nx = image.shape
     oz, oy, ox = origin[0], origin[1], origin[2]
@@ -169,6 +172,10 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                     r2 = dzv * dzv + dyv * dyv + dxv * dxv
                     if r2 > r2max:
                         continue
+                    if inner_excl > 0.0:
+                        ra2 = p[3] * p[3] - dzv * dzv
+                        if ra2 > 0.0 and dyv * dyv + dxv * dxv < inner_excl * inner_excl * ra2:
+                            continue
                     r = math.sqrt(r2)
                     m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz))
                     if bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1:
@@ -193,7 +200,7 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                         grad[0] = 0.0
                         grad[1] = 0.0
                         grad[2] = 0.0
-                    grad[3] = bz * dm if fit_radius else 0.0
+                    grad[3] = bz * dm
                     grad[4] = 1.0
                     grad[5] = fluid
                     grad[6] = fluid * tz
@@ -207,9 +214,13 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
         for u in range(NPAR):
             for w in range(u):
                 JtJ[u, w] = JtJ[w, u]
-        if not fit_radius:
-            JtJ[3, 3] = 1.0
-            Jtr[3] = 0.0
+        for u in range(NPAR):
+            if not free[u]:
+                for w in range(NPAR):
+                    JtJ[u, w] = 0.0
+                    JtJ[w, u] = 0.0
+                JtJ[u, u] = 1.0
+                Jtr[u] = 0.0
         if it >= n_iter or converged or nvox < 4 * NPAR:
             break
         step = _solve_damped(JtJ, Jtr, lam)
@@ -231,15 +242,20 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     for u in range(NPAR):
         p_out[u] = p[u]
     # covariance: residual variance times (J^T J)^-1
-    dof = nvox - (NPAR if fit_radius else NPAR - 1)
+    nfree = 0
+    for u in range(NPAR):
+        if free[u]:
+            nfree += 1
+    dof = nvox - nfree
     s2 = cost / dof if dof > 0 else np.inf
     if nvox >= 4 * NPAR:
         inv = np.linalg.inv(JtJ)
         for u in range(NPAR):
             for w in range(NPAR):
                 cov_out[u, w] = inv[u, w] * s2
-        if not fit_radius:
-            cov_out[3, 3] = 0.0
+        for u in range(NPAR):
+            if not free[u]:
+                cov_out[u, u] = 0.0
     else:
         for u in range(NPAR):
             for w in range(NPAR):
@@ -252,7 +268,7 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
 
 @njit(cache=True, parallel=True)
 def fit_beads(image, pall, origin, voxel, centres, radii, ab, active, sxy, sz, roi_pad, n_iter,
-              fit_radius, v0, v1, p_out, cov_out, stats_out):
+              free, inner_excl, v0, v1, p_out, cov_out, stats_out):
     """Jacobi sweep: fit every active bead with all others frozen at their input values.
 
     Each bead reads only the input arrays and writes only its own output row, so
@@ -262,7 +278,7 @@ def fit_beads(image, pall, origin, voxel, centres, radii, ab, active, sxy, sz, r
     for k in prange(n):
         if active[k]:
             _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
-                     fit_radius, v0, v1, p_out[k], cov_out[k], stats_out[k])
+                     free, inner_excl, v0, v1, p_out[k], cov_out[k], stats_out[k])
         else:
             p_out[k, 0] = centres[k, 0]
             p_out[k, 1] = centres[k, 1]

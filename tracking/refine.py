@@ -152,7 +152,7 @@ def _noise_samples(img, dark, contrast):
     from scipy.ndimage import gaussian_filter
 
     sm = gaussian_filter(img, 1.5)
-    grad = np.sqrt(sum(g**2 for g in np.gradient(sm)[-2:])) if nz < 3 else np.sqrt(sum(g**2 for g in np.gradient(sm)))
+    grad = np.sqrt(sum(g**2 for g in (np.gradient(sm, axis=(1, 2)) if nz < 3 else np.gradient(sm))))
     flat_all = grad < 0.03 * contrast
     flat = flat_all[:, 1:-1, 1:-1] if nz < 3 else flat_all[1:-1, 1:-1, 1:-1]
     if flat.sum() < 200:  # no flat region: fall back on every voxel
@@ -179,7 +179,8 @@ def _fit_noise(lv, rs, factor):
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
-                 active=None, noise=None, roi_pad_um: float | None = None, wall=None) -> RefineResult:
+                 active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
+                 inner_exclusion: float = 0.0) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -215,6 +216,10 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     wall : (axis_yx_um, diameter_um), optional
         The container: the dark glass outside it is part of the model, so beads
         touching the wall are not pulled towards it.
+    free : sequence of 9 bool, optional
+        Which of (z, y, x, R, a, b0, bz, by, bx) are fitted; overrides ``fit_radius``.
+    inner_exclusion : float
+        Leave out the voxels inside this fraction of each bead's apparent radius.
 
     Returns
     -------
@@ -236,12 +241,16 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     cov = np.zeros((n, K.NPAR, K.NPAR))
     stats = np.zeros((n, 4))
     v0, v1 = image_noise(img) if noise is None else (float(noise[0]), float(noise[1]))
+    if free is None:
+        free = np.ones(K.NPAR, np.bool_)
+        free[3] = bool(fit_radius)
+    free = np.ascontiguousarray(free, np.bool_)
     wall_dark = None if wall is None else wall_darkness(img.shape[1:], origin[1:], voxel[1:], wall, sxy)
     for sweep in range(max(1, n_sweeps)):
         pall = np.zeros(img.shape, np.float64) if wall_dark is None else np.repeat(wall_dark[None], img.shape[0], 0)
         K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
-        K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, fit_radius,
-                    v0, v1, p, cov, stats)
+        K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, free,
+                    float(inner_exclusion), v0, v1, p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])
