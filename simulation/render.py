@@ -827,8 +827,10 @@ def load_positions(source, *, diameter_um: float = 600.0) -> PositionSource:
     source : path-like or pandas.DataFrame
         A run directory (``run.json``, ``positions.zarr`` with ``positions``
         (F, N, 3) in R, ``images`` (F, N, 2) and ``taps`` (F,), optional
-        ``jumps.parquet``), or a table with columns
-        ``tap, particle, x_um, y_um, z_um[, r_um]``.
+        ``jumps.parquet``; a ``radii`` list in ``run.json`` gives
+        polydisperse radii in R), or a table with columns
+        ``tap, particle, x_um, y_um, z_um[, r_um]`` (``r_um`` per bead gives
+        polydispersity).
     diameter_um : float
         Bead diameter converting R units to micrometres (R = D/2) and the
         radius of table rows without ``r_um``.
@@ -895,6 +897,9 @@ def _run_source(path: Path, diameter_um) -> PositionSource:
                             "the store needs arrays positions (F, N, 3), images (F, N, 2) and taps (F,)") from None
     index = {int(t): f for f, t in enumerate(taps)}
     Lum = float(L) * um_per_R
+    radii_R = None  # polydisperse runs may list one radius per sphere (units of R)
+    if isinstance(meta.get("radii"), list) and len(meta["radii"]) == pos.shape[1]:
+        radii_R = np.asarray(meta["radii"], float)
 
     def frame(tap):
         if tap not in index:
@@ -905,7 +910,8 @@ def _run_source(path: Path, diameter_um) -> PositionSource:
         p[:, :2] += float(L) * np.asarray(img[f], float)
         p *= um_per_R
         n = len(p)
-        return np.arange(n, dtype=np.int64), p, np.full(n, float(radius_R) * um_per_R)
+        r = radii_R * um_per_R if radii_R is not None else np.full(n, float(radius_R) * um_per_R)
+        return np.arange(n, dtype=np.int64), p, r
 
     jumps = None
     jp = path / "jumps.parquet"

@@ -165,3 +165,18 @@ def test_around_jumps_within_given_taps_and_for_sections(tmp_path):
         choose_around_jumps(src, 1, s.replace(section_z_um=2000.0), allowed_taps=range(0, 4))
     with pytest.raises(Exception, match="no placement"):
         choose_around_jumps(src, 1, s.replace(section_z_um=2000.0))  # the plane cuts no moved bead
+
+
+def test_polydisperse_radii_from_run_json(tmp_path):
+    L = 12.0
+    pos = np.array([[[3.0, 6.0, 1.0], [8.0, 6.0, 1.2]]])
+    run = write_fake_run(tmp_path / "run", pos, np.zeros((1, 2, 2), np.int32), [0], L)
+    meta = json.loads((run / "run.json").read_text())
+    meta["radii"] = [1.0, 1.2]
+    (run / "run.json").write_text(json.dumps(meta))
+    out = render_sequence(run, tmp_path / "seq", params=RenderParams.preset("ideal"),
+                          window=Window((0.0, 3600.0), (0.0, 3600.0), (0.0, 720.0)))
+    truth = pd.read_parquet(out / "truth.parquet").sort_values("particle")
+    assert truth["r_um"].tolist() == pytest.approx([300.0, 360.0])
+    img = open_sequence(out)[0].astype(np.float64)
+    assert (1 - img).sum() * 12 * 12 * 24 == pytest.approx(4 / 3 * math.pi * (300.0 ** 3 + 360.0 ** 3), rel=1e-5)
