@@ -76,15 +76,14 @@ def _file_hashes(path: Path, limit: int = 64 * 2**20) -> dict:
 
 
 def _check_geometry(seq, diameter_um):
-    if seq.is_section:
-        raise ParameterError("single-section sequences are not tracked yet (only (Z, Y, X) stacks); "
-                             "the section mode of the tracker issue is still open")
     dz, dy, dx = seq.voxel_um
     px = diameter_um / max(dy, dx)
     if px < 6:
         raise ParameterError(f"a bead of diameter {diameter_um:g} µm is only {px:.1f} voxels wide at "
                              f"{dx:g} x {dy:g} µm voxels; the tracker needs at least 6: check --diameter-um "
                              "and --voxel-um")
+    if seq.is_section:
+        return
     if diameter_um / dz < 2:
         raise ParameterError(f"a bead of diameter {diameter_um:g} µm spans only {diameter_um / dz:.1f} slices at "
                              f"dz = {dz:g} µm; the height fit needs at least 2 slices per bead")
@@ -261,6 +260,8 @@ class _BlockRunner:
 
         t0 = time.perf_counter()
         img = seq[i]
+        if seq.is_section:
+            return self._section(i, tap, img, part, t0)
         norm = normalise(img, fluid_levels(img))
         shift = np.zeros(3)
         use_prev = self.prev
@@ -286,6 +287,24 @@ class _BlockRunner:
             beads.to_parquet(tmp, index=False)
         atomic_write_text(part.with_suffix(".json"), json.dumps(info))
         self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
+        return info
+
+
+    def _section(self, i, tap, img, part, t0):
+        from .section import locate_section
+
+        res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
+                             config=self.config, scene=self.scene if self.scene_ready else None)
+        self.scene, self.scene_ready = res.scene, True
+        beads = res.beads.copy()
+        beads.insert(0, "tap", tap)
+        info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit, "n_new": 0,
+                "n_lost": 0, "skipped_fraction": 0.0, "shift_z_um": 0.0, "shift_y_um": 0.0, "shift_x_um": 0.0,
+                "seconds": time.perf_counter() - t0, "stage_seconds": res.timings, "scene": _scene_dict(res.scene)}
+        with atomic_path(part) as tmp:
+            beads.to_parquet(tmp, index=False)
+        atomic_write_text(part.with_suffix(".json"), json.dumps(info))
+        self.prev, self.prev_norm, self.prev_index = res.beads, None, i
         return info
 
 
@@ -331,8 +350,17 @@ def _positions(beads, seq, diameter, config, shifts):
     cols = POSITION_COLUMNS
     if len(beads) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
-    linked = link_taps(beads, diameter_um=diameter, search_range_D=config.search_range_D, memory=config.memory,
-                       shifts=shifts)
+    if seq.is_section:  # the sign of h is not known yet: link on |h|, then decide the sign per trajectory
+        from .section import resolve_track_signs
+
+        unsigned = beads.copy()
+        unsigned["z_um"] = float(seq.origin_um[0]) + unsigned["h_um"].abs()
+        linked = link_taps(unsigned, diameter_um=diameter, search_range_D=config.search_range_D,
+                           memory=config.memory, shifts=shifts)
+        linked = resolve_track_signs(linked, 0.5 * diameter, float(seq.origin_um[0]))
+    else:
+        linked = link_taps(beads, diameter_um=diameter, search_range_D=config.search_range_D, memory=config.memory,
+                           shifts=shifts)
     oz, oy, ox = seq.origin_um
     dz, dy, dx = seq.voxel_um
     linked["x"] = (linked["x_um"] - ox) / dx

@@ -196,3 +196,95 @@ def _measure_cue(norm, yx, r_apparent, voxel_um, origin_um):
             sd[k] = float(np.std(vals) / math.sqrt(len(vals)))
     out = np.where(np.isfinite(out), out, 0.0)
     return out, sd
+
+
+def resolve_track_signs(positions: pd.DataFrame, radius_um: float, plane_um: float, *, tol_um: float = 1.0):
+    """Signs of h for whole trajectories of a section sequence (positions already linked).
+
+    A bead keeps its side of the plane along its trajectory.  Evidence, strongest first:
+
+    1. the appearance cue of its taps (``sign_from == "cue"``);
+    2. hard-sphere constraints with its neighbours in any tap (two beads whose
+       discs are closer than 2R and whose |h| differ too little lie on
+       opposite sides), propagated through the neighbour graph;
+    3. compaction drift: beads sink over the taps, so |h| grows below the
+       plane and shrinks above it (the sign of the slope of |h| against tap).
+
+    Returns a copy of ``positions`` with ``z_um``, ``h_um``, ``above`` and
+    ``sign_from`` ("cue", "geometry", "drift" or "default") set per trajectory.
+    """
+    from scipy.spatial import cKDTree
+
+    pos = positions.copy()
+    h_abs = pos["h_um"].abs()
+    pid = pos["particle"].to_numpy()
+    parts = np.unique(pid)
+    index = {p: k for k, p in enumerate(parts)}
+    cue_vote = np.zeros(len(parts))
+    is_cue = (pos["sign_from"] == "cue").to_numpy()
+    for p, a in zip(pid[is_cue], pos["above"].to_numpy()[is_cue]):
+        cue_vote[index[p]] += 1.0 if a else -1.0
+    drift_vote = np.zeros(len(parts))
+    for p, g in pos.groupby("particle"):
+        if len(g) >= 3 and np.ptp(g["tap"]) > 0:
+            t = g["tap"].to_numpy(float)
+            h = g["h_um"].abs().to_numpy()
+            A = np.column_stack([np.ones_like(t), t - t.mean()])
+            coef, res, *_ = np.linalg.lstsq(A, h, rcond=None)
+            dof = len(t) - 2
+            s2 = float(res[0]) / dof if len(res) and dof > 0 else np.nan
+            se = math.sqrt(s2 / np.sum((t - t.mean()) ** 2)) if np.isfinite(s2) and s2 > 0 else np.inf
+            drift_vote[index[p]] = -coef[1] / se if np.isfinite(se) and se > 0 else 0.0
+    # must-differ edges between particles
+    edges: dict[int, set[int]] = {}
+    for tap, g in pos.groupby("tap"):
+        yx = g[["y_um", "x_um"]].to_numpy()
+        ha = g["h_um"].abs().to_numpy()
+        ids = g["particle"].to_numpy()
+        for i, j in cKDTree(yx).query_pairs(2 * radius_um):
+            s = np.linalg.norm(yx[i] - yx[j])
+            if abs(ha[i] - ha[j]) < math.sqrt(max(4 * radius_um**2 - s * s, 0.0)) - tol_um:
+                a, b = index[ids[i]], index[ids[j]]
+                edges.setdefault(a, set()).add(b)
+                edges.setdefault(b, set()).add(a)
+    colour = np.zeros(len(parts), int)
+    source = np.array(["default"] * len(parts), dtype=object)
+    seen = np.zeros(len(parts), bool)
+    for start in range(len(parts)):
+        if seen[start]:
+            continue
+        comp, rel, queue, consistent = [start], {start: 1}, [start], True
+        seen[start] = True
+        while queue:
+            i = queue.pop()
+            for j in edges.get(i, ()):
+                if j not in rel:
+                    rel[j] = -rel[i]
+                    seen[j] = True
+                    comp.append(j)
+                    queue.append(j)
+                elif rel[j] == rel[i]:
+                    consistent = False
+        if not consistent:  # contradictory constraints (noise): each bead on its own evidence
+            for i in comp:
+                v = 1e6 * cue_vote[i] + drift_vote[i]
+                colour[i] = 1 if v >= 0 else -1
+                source[i] = "cue" if cue_vote[i] else ("drift" if drift_vote[i] else "default")
+            continue
+        vote = sum(rel[i] * (1e6 * cue_vote[i] + drift_vote[i]) for i in comp)
+        flip = 1 if vote >= 0 else -1
+        any_cue = any(cue_vote[i] != 0 for i in comp)
+        for i in comp:
+            colour[i] = rel[i] * flip
+            if cue_vote[i] != 0:
+                source[i] = "cue"
+            elif any_cue:
+                source[i] = "geometry"
+            elif vote != 0:
+                source[i] = "drift"
+    sgn = colour[[index[p] for p in pid]]
+    pos["h_um"] = sgn * h_abs.to_numpy()
+    pos["z_um"] = plane_um + pos["h_um"]
+    pos["above"] = sgn > 0
+    pos["sign_from"] = source[[index[p] for p in pid]]
+    return pos
