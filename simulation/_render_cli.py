@@ -71,8 +71,13 @@ def run(args) -> int:
         window = Window(tuple(args.x_um or base.x_um), tuple(args.y_um or base.y_um), tuple(args.z_um or base.z_um))
     t0 = time.perf_counter()
 
+    import sys
+
+    tty = sys.stdout.isatty()
+
     def progress(i, n):
-        print(f"\rtapjump render: image {i}/{n}", end="", flush=True)
+        if tty:
+            print(f"\rtapjump render: image {i}/{n}", end="", flush=True)
 
     out = render_sequence(source, args.out, params=params, window=window, taps=taps,
                           around_jumps=args.around_jumps, format=args.format,
@@ -82,7 +87,7 @@ def run(args) -> int:
 
     truth = pd.read_parquet(out / "truth.parquet")
     n_img = truth["tap"].nunique()
-    print(f"\rtapjump render: wrote {out} ({params.name}, {len(truth)} truth rows over {n_img} taps, "
+    print(f"{chr(13) if tty else ''}tapjump render: wrote {out} ({params.name}, {len(truth)} truth rows over {n_img} taps, "
           f"{int(truth['jumped'].sum())} jumps) in {time.perf_counter() - t0:.1f} s")
     return 0
 
