@@ -209,7 +209,7 @@ def bead_coverage(P, centres, radii, slab_start, slab_beads, origin, spacing,
                         gl_nodes, gl_weights, cue_level, cue_fraction, brk)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _coverage_slice(S, k, centres, radii, slab_start, slab_beads, origin, spacing,
                     gl_nodes, gl_weights, cue_level, cue_fraction, brk):
     """Coverage of slice k into the (Y, X) array S (see :func:`bead_coverage`)."""
@@ -350,7 +350,7 @@ def shade_and_blur_x(P, G, illum_z, lat_y, lat_x, lat_amp, bead_level, kern):
         _shade_blur_x_slice(P[k], G, illum_z[k], lat_y, lat_x, lat_amp, bead_level, kern, row)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _shade_blur_x_slice(S, G, iz, lat_y, lat_x, lat_amp, bead_level, kern, row):
     """Shade one (Y, X) slice and blur its rows along x (see :func:`shade_and_blur_x`)."""
     ny, nx = S.shape
@@ -386,7 +386,7 @@ def blur_y(A, kern):
         _blur_y_slice(A[k], kern, buf)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _blur_y_slice(S, kern, buf):
     """Blur one (Y, X) slice along y in place, ``buf`` (Y, X) scratch."""
     ny, nx = S.shape
@@ -642,7 +642,7 @@ def detect(M, out, key, photons, background, gain, read_noise, offset, vmax, noi
                         noise, rounding, logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _detect_row(mrow, orow, row_index, key, photons, background, gain, read_noise, offset, vmax, noise, rounding,
                 logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt):
     """Detector on one image row (see :func:`detect`); ``lam``, ``cnt`` scratch of the row length."""
