@@ -10,15 +10,16 @@ with t = (v - c_ref) / R_ref, the fluid level's linear change across the bead
 (depth attenuation, bleaching, lateral illumination).  Voxels are weighted by
 1 / (v0 + v1 (I_model - a)): read noise plus Poisson noise growing with the signal.
 
-``m`` is the dark fraction of a ball of radius R convolved with an isotropic
-Gaussian of width sigma, evaluated with the width sigma_n the anisotropic PSF has
-along the local surface normal (sigma_n^2 = s_xy^2 (1 - n_z^2) + s_z^2 n_z^2)::
+``m`` is the dark fraction of a ball of radius R convolved with a Gaussian,
+evaluated with the width s the anisotropic PSF has along the local surface
+normal (s^2 = s_xy^2 (1 - n_z^2) + s_z^2 n_z^2) and the mean tangential variance
+t^2 = (s_xy^2 + s_xy^2 n_z^2 + s_z^2 (1 - n_z^2)) / 2::
 
     m(r) = 1/2 [erf((R - r)/(sqrt2 s)) + erf((R + r)/(sqrt2 s))]
-           - s / (r sqrt(2 pi)) [exp(-(R - r)^2 / 2s^2) - exp(-(R + r)^2 / 2s^2)]
+           - t^2 / (s r sqrt(2 pi)) [exp(-(R - r)^2 / 2s^2) - exp(-(R + r)^2 / 2s^2)]
 
-exact for an isotropic blur (the second term is the curvature correction,
-an edge shift of about s^2 / R).
+exact for an isotropic blur (s = t); the second term is the curvature
+correction, an edge shift of about t^2 / R.
 """
 
 from __future__ import annotations
@@ -35,10 +36,18 @@ NPAR = 9  # cz, cy, cx, R, a, b0, bz, by, bx
 
 
 @njit(cache=True, fastmath=False)
-def ball_profile(r, R, s):
-    """Dark fraction m(r) of a blurred ball and dm/dr (r, R, s in the same unit)."""
+def ball_profile(r, R, s, sc2=-1.0):
+    """Dark fraction m(r) of a blurred ball and dm/dr (r, R, s in the same unit).
+
+    ``s`` is the blur width across the surface (along its normal); ``sc2`` the
+    mean variance of the blur along the surface's two tangent directions, which
+    sets the curvature shift of the blurred edge (about sc2 / R).  For an
+    isotropic Gaussian (sc2 = s^2, the default) the profile is exact.
+    """
     if s <= 0.0:
         return (1.0 if r < R else 0.0), 0.0
+    if sc2 < 0.0:
+        sc2 = s * s
     d = r - R
     if d > 5.0 * s:
         return 0.0, 0.0
@@ -56,9 +65,10 @@ def ball_profile(r, R, s):
         erfb = math.erf(b)
     rr = r if r > 1e-9 * R else 1e-9 * R
     h = ea - eb
-    m = 0.5 * (math.erf(a) + erfb) - s / (rr * _SQRT2PI) * h
+    kc = sc2 / (s * _SQRT2PI)
+    m = 0.5 * (math.erf(a) + erfb) - kc / rr * h
     dh = (2.0 * a * ea + 2.0 * b * eb) / q
-    dm = (-ea + eb) * _INVSQRTPI / q - s / _SQRT2PI * (dh / rr - h / (rr * rr))
+    dm = (-ea + eb) * _INVSQRTPI / q - kc * (dh / rr - h / (rr * rr))
     return m, dm
 
 
@@ -71,10 +81,19 @@ def _sigma_n(dz, r, sxy, sz):
 
 
 @njit(cache=True)
+def _sigma_t2(dz, r, sxy, sz):
+    """Mean blur variance along the two surface tangents (azimuthal: sxy; meridional: mixes sxy and sz)."""
+    if r <= 0.0:
+        return sxy * sxy
+    nz2 = (dz / r) ** 2
+    return 0.5 * (sxy * sxy + sxy * sxy * nz2 + sz * sz * (1.0 - nz2))
+
+
+@njit(cache=True)
 def _dark(z, y, x, j, centres, radii, sxy, sz):
     dzv = z - centres[j, 0]
     r = math.sqrt(dzv * dzv + (y - centres[j, 1]) ** 2 + (x - centres[j, 2]) ** 2)
-    m, dm = ball_profile(r, radii[j], _sigma_n(dzv, r, sxy, sz))
+    m, dm = ball_profile(r, radii[j], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
     return m
 
 
@@ -177,7 +196,7 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                         if ra2 > 0.0 and dyv * dyv + dxv * dxv < inner_excl * inner_excl * ra2:
                             continue
                     r = math.sqrt(r2)
-                    m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz))
+                    m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
                     if bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1:
                         pn = nbuf[kk - bk0, jj - bj0, ii - bi0]
                     else:
@@ -214,8 +233,13 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
         for u in range(NPAR):
             for w in range(u):
                 JtJ[u, w] = JtJ[w, u]
+        dmax = 0.0
         for u in range(NPAR):
-            if not free[u]:
+            if JtJ[u, u] > dmax:
+                dmax = JtJ[u, u]
+        for u in range(NPAR):
+            # fixed parameters, and those the voxels do not constrain (a bead barely inside the image)
+            if not free[u] or JtJ[u, u] <= 1e-12 * dmax:
                 for w in range(NPAR):
                     JtJ[u, w] = 0.0
                     JtJ[w, u] = 0.0
@@ -223,7 +247,11 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                 Jtr[u] = 0.0
         if it >= n_iter or converged or nvox < 4 * NPAR:
             break
-        step = _solve_damped(JtJ, Jtr, lam)
+        step = np.zeros(NPAR)
+        try:
+            step = _solve_damped(JtJ, Jtr, lam)
+        except Exception:
+            break
         # keep steps physical: at most a quarter radius per iteration
         smax = 0.0
         for u in range(4):
@@ -248,8 +276,14 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
             nfree += 1
     dof = nvox - nfree
     s2 = cost / dof if dof > 0 else np.inf
-    if nvox >= 4 * NPAR:
-        inv = np.linalg.inv(JtJ)
+    ok = nvox >= 4 * NPAR
+    inv = np.zeros((NPAR, NPAR))
+    if ok:
+        try:
+            inv = np.linalg.inv(JtJ)
+        except Exception:  # degenerate geometry: report the fit without uncertainties
+            ok = False
+    if ok:
         for u in range(NPAR):
             for w in range(NPAR):
                 cov_out[u, w] = inv[u, w] * s2

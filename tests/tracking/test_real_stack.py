@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
 import pandas as pd
 
 from validation.cli import main
@@ -20,7 +21,8 @@ def test_peri_stack_tracks_and_draws(peri_stack, tmp_path, capsys):
     pos = pd.read_parquet(out / "positions.parquet")
     assert len(pos) >= 25                                   # by eye the stack holds about 40 spheres
     assert pos.r_um.between(3.75, 6.25).all()
-    assert pos[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].lt(0.5).all().all()
+    sig = pos[["sigma_x_um", "sigma_y_um", "sigma_z_um"]]
+    assert np.isfinite(sig.to_numpy()).all() and (sig.median() < 0.1).all()   # voxels; beads cut by a face: larger
     run = json.loads((out / "run.json").read_text())
     sz, sxy = run["scene"]["psf_sigma_um"]
     assert 0.5 < sxy < 5 and 0.5 < sz < 5                  # a blurred, not a sharp and not a flat, image
