@@ -671,22 +671,26 @@ def _detect_row(mrow, orow, row_index, key, photons, background, gain, read_nois
 
 
 @njit(cache=True, parallel=True)
-def blur_z_detect(A, out, k_lo, kern, key, photons, background, gain, read_noise, offset, vmax, noise, rounding,
-                  logfact, cdf, off, length, guide, scale, G, kn, wn, fn):
-    """Fused :func:`blur_z` and :func:`detect`: out[k] is the detected slice ``k_lo + k`` of A blurred along z.
+def blur_z_detect(A, out, k_lo, j_lo, i_lo, kern, key, photons, background, gain, read_noise, offset, vmax, noise,
+                  rounding, logfact, cdf, off, length, guide, scale, G, kn, wn, fn):
+    """Fused :func:`blur_z` and :func:`detect`: out[k, j, i] is the detected voxel
+    ``(k_lo + k, j_lo + j, i_lo + i)`` of A blurred along z.
 
     Works on one (Z, X) plane per y row, so each plane is blurred and
     detected while in cache.  The noise streams are those of :func:`detect`
-    on ``A[k_lo:k_lo + len(out)]``: the result is identical.
+    on the cropped ``A[k_lo:, j_lo:, i_lo:]`` of ``out``'s shape: the result is identical.
+    ``A`` may extend beyond ``out`` by a margin (the PSF support) so that the
+    border voxels see the beads outside the field of view, as a microscope does.
     """
-    nz, ny, nx = A.shape
-    no = out.shape[0]
+    nz = A.shape[0]
+    no, ny, nx = out.shape
     nk = kern.shape[0]
     r = nk // 2
     for j in prange(ny):
         buf = np.empty(nx, dtype=np.float32)
         lam = np.empty(nx)
         cnt = np.empty(nx)
+        ja = j_lo + j
         for ko in range(no):
             k = k_lo + ko
             if nk > 1:
@@ -696,9 +700,9 @@ def blur_z_detect(A, out, k_lo, kern, key, photons, background, gain, read_noise
                     kk = _reflect(k + t - r, nz)
                     w = kern[t]
                     for i in range(nx):
-                        buf[i] += w * A[kk, j, i]
+                        buf[i] += w * A[kk, ja, i_lo + i]
             else:
                 for i in range(nx):
-                    buf[i] = A[k, j, i]
+                    buf[i] = A[k, ja, i_lo + i]
             _detect_row(buf, out[ko, j], ko * ny + j, key, photons, background, gain, read_noise, offset, vmax,
                         noise, rounding, logfact, cdf, off, length, guide, scale, G, kn, wn, fn, lam, cnt)

@@ -407,7 +407,13 @@ def psf_sigmas_from_optics(na: float, wavelength_um: float, *, pinhole_au: float
 
 
 def gaussian_kernel(sigma_vox: float, truncate: float = 4.0) -> np.ndarray:
-    """Pixel-integrated Gaussian of standard deviation ``sigma_vox`` voxels, summing to one.
+    """Gaussian of standard deviation ``sigma_vox`` voxels sampled at the voxel centres, summing to one.
+
+    The voxel coverage is already integrated over each voxel (the detector's
+    pixel), so the optical PSF is sampled, not integrated again: the image is
+    then the continuous blur of the voxel-integrated object (its discrete
+    variance is sigma^2; sampling a Gaussian of sigma >= 1 voxel aliases below
+    1e-8).
 
     Parameters
     ----------
@@ -420,13 +426,11 @@ def gaussian_kernel(sigma_vox: float, truncate: float = 4.0) -> np.ndarray:
     -------
     numpy.ndarray of float32, odd length
     """
-    from scipy.special import erf
-
     if sigma_vox <= 0:
         return np.ones(1, np.float32)
     r = max(1, int(math.ceil(truncate * sigma_vox)))
-    edges = (np.arange(-r, r + 2) - 0.5) / (math.sqrt(2.0) * sigma_vox)
-    w = np.diff(0.5 * erf(edges))
+    x = np.arange(-r, r + 1, dtype=np.float64)
+    w = np.exp(-0.5 * (x / sigma_vox) ** 2)
     return (w / w.sum()).astype(np.float32)
 
 
@@ -693,9 +697,19 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         raise ParameterError(f"{len(centres)} centres but {len(radii)} radii; give one radius per bead")
     if check:
         _check_beads(centres, radii, params, f"tap {tap}")
-    shape, origin, spacing = _image_grid(params, window)
+    shape_out, origin_out, spacing = _image_grid(params, window)
+    sxy, sz = params.psf_sigmas_um
+    kx = gaussian_kernel(sxy / spacing[2], params.psf_truncate)
+    ky = gaussian_kernel(sxy / spacing[1], params.psf_truncate)
+    kz = gaussian_kernel(sz / spacing[0], params.psf_truncate) if shape_out[0] > 1 else np.ones(1, np.float32)
+    # render a margin of the PSF's support around the field of view and crop it after the blur, so that border
+    # voxels see the beads just outside the field, as a microscope does (sections: the sub-stack is that margin)
+    mz = 0 if params.section_z_um is not None else len(kz) // 2
+    my, mx = len(ky) // 2, len(kx) // 2
+    shape = (shape_out[0] + 2 * mz, shape_out[1] + 2 * my, shape_out[2] + 2 * mx)
+    origin = (origin_out[0] - mz * spacing[0], origin_out[1] - my * spacing[1], origin_out[2] - mx * spacing[2])
     nz, ny, nx = shape
-    # keep the beads that touch the grid (plus the axial PSF margin for sections)
+    # keep the beads that touch the rendered grid
     lo = np.array(origin) - 0.5 * np.array(spacing)
     hi = lo + np.array(shape) * np.array(spacing)
     keep = np.all((centres + radii[:, None] > lo) & (centres - radii[:, None] < hi), axis=1)
@@ -713,13 +727,10 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
     per = 2 * math.pi / params.lateral_period_um
     lat_y = np.cos(per * (origin[1] + spacing[1] * np.arange(ny)) + params.lateral_phase[0]).astype(np.float32)
     lat_x = np.cos(per * (origin[2] + spacing[2] * np.arange(nx)) + params.lateral_phase[1]).astype(np.float32)
-    sxy, sz = params.psf_sigmas_um
-    kx = gaussian_kernel(sxy / spacing[2], params.psf_truncate)
-    ky = gaussian_kernel(sxy / spacing[1], params.psf_truncate)
-    kz = gaussian_kernel(sz / spacing[0], params.psf_truncate) if nz > 1 else np.ones(1, np.float32)
     amp, level = np.float32(params.lateral_amplitude), np.float32(params.bead_level)
-    k_lo = nz // 2 if params.section_z_um is not None else 0
-    out = np.empty((1 if params.section_z_um is not None else nz, ny, nx), _DTYPES[params.dtype])
+    k_lo = nz // 2 if params.section_z_um is not None else mz
+    out = np.empty((1 if params.section_z_um is not None else shape_out[0], shape_out[1], shape_out[2]),
+                   _DTYPES[params.dtype])
     # brightest possible signal (blur kernels are normalised): sizes the Poisson tables
     m_max = float(illum_z.max()) * (1.0 + params.lateral_amplitude) * max(1.0, params.bead_level)
     tables = _poisson_tables(params.photons * (m_max + params.background) if params.noise else 1.0)
@@ -735,7 +746,7 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
                                  np.asarray(spacing, np.float64), gx, gw, float(params.cue_level),
                                  float(params.cue_radius_fraction), illum_z, lat_y, lat_x, amp, level, kx, ky)
         t2 = clock()
-        K.blur_z_detect(P, out, k_lo, kz, *det)
+        K.blur_z_detect(P, out, k_lo, my, mx, kz, *det)
     else:  # the same model stage by stage (kept as the reference of the fused kernels)
         K.bead_coverage(P, centres, radii, start, beads, np.asarray(origin, np.float64),
                         np.asarray(spacing, np.float64), gx, gw, float(params.cue_level),
@@ -746,7 +757,8 @@ def render_image(centres_zyx, radii_um, params: RenderParams, window: Window, *,
         t2 = clock()
         if len(kz) > 1:
             K.blur_z(P, kz)
-        K.detect(P[k_lo:k_lo + out.shape[0]], out, *det)
+        K.detect(np.ascontiguousarray(P[k_lo:k_lo + out.shape[0], my:my + out.shape[1], mx:mx + out.shape[2]]),
+                 out, *det)
     if timings is not None:
         timings.update(prepare=t1 - t0, geometry_psf_xy=t2 - t1, psf_z_detector=clock() - t2)
     return out[0] if params.section_z_um is not None else out

@@ -22,21 +22,38 @@ def beads():
 
 @pytest.mark.parametrize("sigma", [(12.0, 24.0), (30.0, 5.0), (7.0, 70.0)])
 def test_psf_conserves_total_intensity(beads, sigma):
+    """Blurring neither gains nor loses light: a scene whose beads and glass stay clear of the borders by more
+    than the PSF's support (so no light crosses them) has the same total with and without blur."""
     c, r = beads
-    p = RenderParams.preset("ideal", lateral_amplitude=0.3, lateral_period_um=700.0,
-                            attenuation_length_um=2000.0, container_diameter_um=900.0,
-                            container_axis_yx_um=(720.0, 900.0))
-    sharp = render_image(c, r, p, WIN).astype(np.float64)
-    blurred = render_image(c, r, p.replace(psf_sigma_xy_um=sigma[0], psf_sigma_z_um=sigma[1]), WIN)
+    # the same beads, in a window padded by 4 sigma of the widest PSF on every side
+    pad = 4 * 70.0
+    win = Window((-pad, 1800.0 + pad), (-pad, 1440.0 + pad), (-pad, 720.0 + pad))
+    p = RenderParams.preset("ideal", container_diameter_um=None)
+    sharp = render_image(c, r, p, win).astype(np.float64)
+    blurred = render_image(c, r, p.replace(psf_sigma_xy_um=sigma[0], psf_sigma_z_um=sigma[1]), win)
     assert blurred.astype(np.float64).sum() == pytest.approx(sharp.sum(), rel=1e-4)
     assert not np.allclose(blurred, sharp)
+
+
+def test_border_voxels_see_beads_outside_the_field():
+    """The microscope blurs what lies just outside its field into the border voxels: a bead 10 um beyond the
+    window's x edge darkens the first column when there is a PSF (the renderer draws a margin, then crops)."""
+    c = np.array([[360.0, 720.0, -310.0]])       # (z, y, x): surface 10 um left of x = 0
+    r = np.array([300.0])
+    win = Window((0.0, 600.0), (0.0, 1440.0), (0.0, 720.0))
+    p = RenderParams.preset("ideal", container_diameter_um=None)
+    sharp = render_image(c, r, p, win).astype(np.float64)
+    blurred = render_image(c, r, p.replace(psf_sigma_xy_um=12.0, psf_sigma_z_um=24.0), win).astype(np.float64)
+    assert sharp[15, 60, 0] == pytest.approx(sharp.max())          # no coverage inside the field
+    assert blurred[15, 60, 0] < 0.97 * sharp.max()                  # but its blur reaches the first column
+    assert blurred[15, 60, -1] == pytest.approx(sharp.max(), rel=1e-6)
 
 
 def test_gaussian_kernel_is_normalised_with_right_width():
     k = gaussian_kernel(3.0).astype(np.float64)
     assert len(k) % 2 == 1 and k.sum() == pytest.approx(1.0, abs=1e-6)
     x = np.arange(len(k)) - len(k) // 2
-    assert (k * x ** 2).sum() == pytest.approx(9.0 + 1.0 / 12.0, rel=1e-3)  # pixel integration adds 1/12
+    assert (k * x ** 2).sum() == pytest.approx(9.0, rel=1e-3)  # sampled, not pixel-integrated (coverage is)
     assert gaussian_kernel(0.0).tolist() == [1.0]
 
 
