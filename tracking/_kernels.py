@@ -144,7 +144,7 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     i0 = 0
     i1 = 0
     # neighbours' darkness (pall minus this bead's own input term) on a box with a margin, computed once
-    margin = 0.5 * roi_pad
+    margin = 0.25 * roi_pad
     rb = p[3] + roi_pad + margin
     bk0 = max(0, int(math.floor((p[0] - rb - oz) / dz)))
     bk1 = min(nz, int(math.ceil((p[0] + rb - oz) / dz)) + 1)

@@ -213,8 +213,8 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         # refit the suspicious beads and their neighbours together (a moved bead misleads its neighbours' fits)
         start = np.where(plausible[:, None], res.centres, c0)
         start_r = np.where(plausible, res.radii, r0)
-        near = _around(start, suspicious, 2.5 * radius_um)
-        res2 = refine_stack(img, start, start_r, n_sweeps=config.n_sweeps, active=near, levels=res.levels, **kw)
+        near = _around(start, suspicious, 2.2 * radius_um)
+        res2 = refine_stack(img, start, start_r, n_sweeps=2, active=near, levels=res.levels, **kw)
         _keep_frozen_stats(res2, res, near)
         res = res2
         n_refit += int(near.sum())
@@ -242,7 +242,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                            np.array([[np.percentile(img, 1), np.ptp(np.percentile(img, [1, 99])), 0, 0, 0]]), n_new, 0)
         lv_new[:, 2:] = 0.0
         focus = np.r_[np.zeros(len(res.centres), bool), np.ones(n_new, bool)]
-        near = _around(centres, focus, 2.5 * radius_um)
+        near = _around(centres, focus, 2.2 * radius_um)
         res3 = refine_stack(img, centres, radii, n_sweeps=config.n_sweeps, active=near,
                             levels=np.vstack([res.levels, lv_new]), **kw)
         _keep_frozen_stats(res3, _pad(res, n_new), near)

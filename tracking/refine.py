@@ -177,6 +177,21 @@ def _fit_noise(lv, rs, factor):
     return v0, v1
 
 
+def _relevant(centres, radii, active, reach):
+    """Beads that are active or close enough to an active one to shade its fit region."""
+    if active.all():
+        return np.ones(len(centres), bool)
+    from scipy.spatial import cKDTree
+
+    rel = active.copy()
+    if active.any():
+        tree = cKDTree(centres)
+        rmax = float(radii.max())
+        for hits in tree.query_ball_point(centres[active], 2 * rmax + reach):
+            rel[hits] = True
+    return rel
+
+
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
                  active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
@@ -246,9 +261,13 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         free[3] = bool(fit_radius)
     free = np.ascontiguousarray(free, np.bool_)
     wall_dark = None if wall is None else wall_darkness(img.shape[1:], origin[1:], voxel[1:], wall, sxy)
+    blur_reach = 5.0 * max(sxy, sz)
     for sweep in range(max(1, n_sweeps)):
         pall = np.zeros(img.shape, np.float64) if wall_dark is None else np.repeat(wall_dark[None], img.shape[0], 0)
-        K.render_model(np.asarray(img.shape, np.int64), origin, voxel, centres, radii, sxy, sz, 5.0 * max(sxy, sz), pall)
+        # only beads whose blurred image can reach an active bead's fit region enter the model image
+        rel = _relevant(centres, radii, act, pad + blur_reach)
+        K.render_model(np.asarray(img.shape, np.int64), origin, voxel, np.ascontiguousarray(centres[rel]),
+                       np.ascontiguousarray(radii[rel]), sxy, sz, blur_reach, pall)
         K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, free,
                     float(inner_exclusion), v0, v1, p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
