@@ -48,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inhibit-jumps", action="store_true", help="apply the PRL's jump inhibition")
     p.add_argument("--max-sweeps", type=int, default=5000, help="sweep cap per tap (default 5000)")
     p.add_argument("--skin", type=float, default=None,
-                   help="Verlet-list skin in R (default 0.6; 0 = cell lists only)")
+                   help="Verlet-list skin in R (default 0 = cell lists; e.g. 0.6)")
     p.add_argument("--gas-phi", type=float, default=0.10,
                    help="packing fraction of the initial random gas (default 0.10)")
     p.add_argument("--save-every", type=int, default=1, help="store positions every k taps (default 1)")

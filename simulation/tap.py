@@ -127,7 +127,7 @@ class SimConfig:
     inhibit_layer: float = 2.0
     inhibit_p_at_R: float = 1e-6
     max_sweeps: int = 5000
-    skin: float = 0.6
+    skin: float = 0.0
     gas_phi: float = 0.10
     save_every: int = 1
     checkpoint_every: int = 100
@@ -372,7 +372,7 @@ def tap0_row(cfg: SimConfig, state: State) -> dict:
 
 
 def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float = 0.0, seed: int = 0,
-              max_sweeps: int = 10 ** 6, skin: float = 0.6) -> tuple[np.ndarray, np.ndarray, dict]:
+              max_sweeps: int = 10 ** 6, skin: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Settle arbitrary non-overlapping spheres by the redeposition alone (no dilation).
 
     Parameters
