@@ -96,16 +96,29 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     from scipy.optimize import minimize
 
     c, r = np.asarray(centres, float), np.asarray(radii, float)
-    active = np.zeros(len(c), bool)
-    active[np.argsort(-r)[: max(1, n_beads)]] = True  # fit the largest sections; every bead stays in the model
     dz, dy, dx = voxel_um
+    # the best-seen beads near the middle of the stack, on a crop around them (each evaluation stays cheap)
+    lo, hi = _grid(image.shape, origin_um, voxel_um)
+    inner = np.all((c - r[:, None] > lo) & (c + r[:, None] < hi), axis=1)
+    pool = np.flatnonzero(inner) if inner.sum() >= n_beads else np.arange(len(c))
+    mid = 0.5 * (lo + hi)
+    pick = pool[np.argsort(np.linalg.norm(c[pool] - mid, axis=1))[: max(1, n_beads)]]
+    reach = float(r.max()) * 1.5 + 3.5 * 3.0 * max(dz, dx)
+    k0 = np.maximum(np.floor((c[pick].min(0) - reach - np.asarray(origin_um)) / np.asarray(voxel_um)).astype(int), 0)
+    k1 = np.minimum(np.ceil((c[pick].max(0) + reach - np.asarray(origin_um)) / np.asarray(voxel_um)).astype(int) + 1,
+                    image.shape)
+    image = np.ascontiguousarray(image[k0[0]:k1[0], k0[1]:k1[1], k0[2]:k1[2]], np.float64)
+    origin_um = tuple(np.asarray(origin_um) + k0 * np.asarray(voxel_um))
+    clo, chi = _grid(image.shape, origin_um, voxel_um)
+    near = np.all((c + r[:, None] > clo - reach) & (c - r[:, None] < chi + reach), axis=1)
+    active = np.isin(np.flatnonzero(near), pick)  # fit the picked beads; their neighbours stay in the model
+    c, r = c[near], r[near]
     x0 = np.log([start[0] or dz, start[1] or dx])
-    lo, hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
+    log_lo, log_hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
     pad = 3.5 * 2.0 * max(dz, dx) + 0.5 * max(dz, dx)  # one voxel set for every candidate, so costs compare
 
     def cost(logs):
-        logs = np.clip(logs, lo, hi)
-        sz, sxy = np.exp(logs)
+        sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
                            n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active)
         return float(np.nansum((res.rms**2 * res.nvox)[active]))
@@ -113,7 +126,7 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     simplex = np.array([x0, x0 + [0.4, 0.0], x0 + [0.0, 0.4]])  # +-50 % steps: the default is tiny at log(1) = 0
     opt = minimize(cost, x0, method="Nelder-Mead",
                    options={"xatol": 0.02, "fatol": 1e-5, "maxiter": 60, "initial_simplex": simplex})
-    sz, sxy = np.exp(np.clip(opt.x, lo, hi))
+    sz, sxy = np.exp(np.clip(opt.x, log_lo, log_hi))
     return float(sz), float(sxy)
 
 
