@@ -242,7 +242,11 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     """
     from . import _kernels as K
 
-    img = np.ascontiguousarray(image, dtype=np.float64)
+    img = np.ascontiguousarray(image)
+    if img.dtype.kind not in "uif":
+        raise ValueError(f"refine_stack needs a real-valued image, not {img.dtype}")
+    if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):  # the kernels are compiled for these
+        img = img.astype(np.float64)
     centres = np.ascontiguousarray(np.asarray(centres_um, np.float64).reshape(-1, 3))
     radii = np.ascontiguousarray(np.asarray(radii_um, np.float64).reshape(-1))
     n = len(centres)
