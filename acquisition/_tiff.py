@@ -61,8 +61,7 @@ def tiff_guard(path, what="read"):
         yield
     except SequenceError:
         raise
-    except (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, RuntimeError,
-            AttributeError, struct_error(), MemoryError, OverflowError, ZeroDivisionError) as exc:
+    except Exception as exc:  # a damaged file can surface as any error of tifffile or its codecs (zlib.error, ...)
         raise SequenceError(path, f"cannot {what} this TIFF file ({type(exc).__name__}: {exc})",
                             "check that the file is complete (not truncated or still being written) "
                             "and is a valid TIFF; re-export it from the microscope software") from None
@@ -72,12 +71,6 @@ def tiff_guard(path, what="read"):
     if trap.messages:
         raise SequenceError(path, f"the TIFF file is damaged or truncated (tifffile: {trap.messages[0]})",
                             "re-copy or re-export the file; a truncated transfer is the usual cause")
-
-
-def struct_error():
-    import struct
-
-    return struct.error
 
 
 @dataclass
