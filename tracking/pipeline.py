@@ -276,6 +276,12 @@ class _BlockRunner:
                 use_prev[["z_um", "y_um", "x_um"]] += shift
         res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
                            config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None)
+        info = self._save(part, tap, res, shift, t0)
+        self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
+        return info
+
+    def _save(self, part, tap, res, shift, t0):
+        """Write one finished tap (beads and its record) atomically; returns the record."""
         self.scene, self.scene_ready = res.scene, True
         beads = res.beads.copy()
         beads.insert(0, "tap", tap)
@@ -286,7 +292,6 @@ class _BlockRunner:
         with atomic_path(part) as tmp:
             beads.to_parquet(tmp, index=False)
         atomic_write_text(part.with_suffix(".json"), json.dumps(info))
-        self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
         return info
 
 
@@ -295,15 +300,7 @@ class _BlockRunner:
 
         res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
                              config=self.config, scene=self.scene if self.scene_ready else None)
-        self.scene, self.scene_ready = res.scene, True
-        beads = res.beads.copy()
-        beads.insert(0, "tap", tap)
-        info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit, "n_new": 0,
-                "n_lost": 0, "skipped_fraction": 0.0, "shift_z_um": 0.0, "shift_y_um": 0.0, "shift_x_um": 0.0,
-                "seconds": time.perf_counter() - t0, "stage_seconds": res.timings, "scene": _scene_dict(res.scene)}
-        with atomic_path(part) as tmp:
-            beads.to_parquet(tmp, index=False)
-        atomic_write_text(part.with_suffix(".json"), json.dumps(info))
+        info = self._save(part, tap, res, np.zeros(3), t0)
         self.prev, self.prev_norm, self.prev_index = res.beads, None, i
         return info
 
