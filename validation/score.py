@@ -7,6 +7,9 @@ matched to other truth beads (cut by the border) are neither hits nor false
 positives.  Jumps follow DESIGN.md: a truth jump is a net displacement of at
 least 0.25 D between consecutive images; truth displacements between 0.15 D
 and 0.25 D are ambiguous and count neither as missed nor as false.
+Whole trajectories are scored with the ISBI measures (:mod:`validation.isbi`,
+same gate) and, given the image model, localisation against the Cramer-Rao
+bound of an isolated bead (:mod:`validation.crb`).
 """
 
 from __future__ import annotations
@@ -70,7 +73,8 @@ def _ks_pixel_locking(found_frac, true_frac):
 
 
 def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, voxel_um, origin_um,
-          jumps: pd.DataFrame | None = None, jump_D: float = 0.25, ambiguous_D: float = 0.15) -> Score:
+          jumps: pd.DataFrame | None = None, jump_D: float = 0.25, ambiguous_D: float = 0.15,
+          render_params=None) -> Score:
     """Compare tracked positions (and the jump catalogue) with the truth table.
 
     Parameters
@@ -85,15 +89,33 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
         Grid of the images (for the pixel-locking test).
     jumps : DataFrame, optional
         The jump catalogue; scored if given.
+    jump_D, ambiguous_D : float
+        Truth jump threshold and start of the ambiguous band, D.
+    render_params : simulation.render.RenderParams, optional
+        The image model of the sequence (its ``render.json``); adds the
+        Cramer-Rao bound of an isolated bead's centre ``crb_{z,y,x}_um`` (see
+        :func:`validation.crb.crb_centre`) and ``rmse_over_crb_{z,y,x}``.
+
+    Notes
+    -----
+    Metrics (``Score.table``): recall, precision, f1, n_truth_scored,
+    n_found; rmse/bias/p95 per axis (um, and rmse in D); disp_rmse per axis
+    (D); calib per axis and sigma quartile; ks_pixel_lock per axis (p);
+    isbi_alpha, isbi_beta, isbi_jaccard (points), isbi_jaccard_tracks,
+    isbi_tracks_truth/found/spurious (whole trajectories, gate 0.5 R, see
+    :mod:`validation.isbi`); crb and rmse_over_crb with ``render_params``;
+    jump scores with ``jumps``.
 
     Returns
     -------
     Score
     """
     R = 0.5 * diameter_um
+    positions = positions.reset_index(drop=True)
     rows = []
     scored_truth = truth["visible"] >= 0.5
     tp = fn = fp = 0
+    unscored_found = []   # index labels of found rows matched to truth beads that are not scored
     for tap, tr in truth.groupby("tap"):
         fo = positions[positions["tap"] == tap]
         fi, ti = match_tap(fo, tr, 0.5 * R)
@@ -105,6 +127,7 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
         tp += int((matched_t & sc).sum())
         fn += int((~matched_t & sc).sum())
         fp += int((~matched_f).sum())
+        unscored_found.extend(fo.index[fi[~sc[ti]]].tolist())
         for a, b in zip(fi, ti):
             f, t = fo.iloc[a], tr.iloc[b]
             row = {"tap": tap, "particle": int(f["particle"]), "truth_particle": int(t["particle"]),
@@ -163,9 +186,56 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
             tf = ((ms[f"true_{ax}_um"].to_numpy() - org) / vox) % 1.0
             stat, p = _ks_pixel_locking(ff, tf)
             add(f"ks_pixel_lock_{ax}_p", p)
+    add_isbi_scores(add, positions, truth[scored_truth], unscored_found, 0.5 * R)
+    if render_params is not None:
+        add_crb(add, render_params, ms)
     if jumps is not None:
         add_jump_scores(add, positions, truth, jumps, m, jump_D, ambiguous_D)
     return Score(pd.DataFrame(out), m)
+
+
+def add_isbi_scores(add, positions, scored_truth, unscored_found, gate_um):
+    """ISBI alpha, beta and Jaccard (points and tracks) of whole trajectories, gate ``gate_um``.
+
+    Truth tracks are the scored truth beads (one track per particle and
+    periodic copy); found positions matched in their tap to a bead that is
+    not scored are left out, as in recall and precision.
+    """
+    from .isbi import isbi_scores
+
+    t = scored_truth
+    key = t["particle"].to_numpy(np.int64)
+    if "copy" in t.columns:
+        key = key * 1000 + t["copy"].to_numpy(np.int64)
+    t = pd.DataFrame({"tap": t["tap"].to_numpy(), "particle": key, "x_um": t["x_um"].to_numpy(float),
+                      "y_um": t["y_um"].to_numpy(float), "z_um": t["z_um"].to_numpy(float)})
+    f = positions.drop(index=unscored_found)
+    f = f[np.isfinite(f[["x_um", "y_um", "z_um"]].to_numpy(float)).all(axis=1)][["tap", "particle", "x_um", "y_um",
+                                                                                  "z_um"]].copy()
+    dup = f.duplicated(["tap", "particle"]).to_numpy()
+    if dup.any():   # one id twice in a tap (a linking fault): each extra row is a track of its own
+        top = int(f["particle"].max()) + 1 if len(f) else 0
+        f.loc[dup, "particle"] = top + np.arange(int(dup.sum()))
+    s = isbi_scores(t, f, gate_um=gate_um)
+    add("isbi_alpha", s.alpha)
+    add("isbi_beta", s.beta)
+    add("isbi_jaccard", s.jaccard_points)
+    add("isbi_jaccard_tracks", s.jaccard_tracks)
+    add("isbi_tracks_truth", s.n_truth_tracks)
+    add("isbi_tracks_found", s.n_found_tracks)
+    add("isbi_tracks_spurious", s.n_spurious)
+
+
+def add_crb(add, render_params, ms):
+    """Cramer-Rao bound of an isolated bead's centre under the render model, and the RMSE over it."""
+    from .crb import crb_centre
+
+    crb = crb_centre(render_params)
+    for k, ax in enumerate(("z", "y", "x")):
+        add(f"crb_{ax}_um", crb[k], "um")
+    for k, ax in enumerate(("z", "y", "x")):
+        e = ms[f"e{ax}_um"].to_numpy() if len(ms) else np.array([])
+        add(f"rmse_over_crb_{ax}", np.sqrt(np.mean(e**2)) / crb[k] if len(e) and crb[k] > 0 else math.nan)
 
 
 def add_jump_scores(add, positions, truth, jumps, matches, jump_D, ambiguous_D):

@@ -90,3 +90,48 @@ def test_match_respects_the_gate():
     b = pd.DataFrame({"x_um": [100.0, 1200.0], "y_um": [0.0, 0.0], "z_um": [0.0, 0.0]})
     fi, ti = match_tap(a, b, 150.0)
     assert list(fi) == [0] and list(ti) == [0]
+
+
+def test_isbi_measures_in_the_score_table():
+    """Exact truth scores 1; swapping two ids at the last of 3 taps costs one eps per track: alpha = 1 - 2/30."""
+    t = _truth(n=10, taps=3)
+    f = _as_found(t)
+    s = score(f, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    for name in ("isbi_alpha", "isbi_beta", "isbi_jaccard", "isbi_jaccard_tracks"):
+        assert s.value(name) == 1.0
+    assert s.value("isbi_tracks_truth") == 10 and s.value("isbi_tracks_spurious") == 0
+    # swap the ids of found beads 0 and 1 at the last tap: each of the 2 tracks loses 1 point of 3
+    sw = f.copy()
+    last = sw["tap"] == 2
+    a, b = last & (sw["particle"] == 1000), last & (sw["particle"] == 1001)
+    sw.loc[a, "particle"], sw.loc[b, "particle"] = 1001, 1000
+    s = score(sw, t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    assert s.value("isbi_alpha") == pytest.approx(1 - 2 / 30)          # 2 eps of 30 eps
+    assert s.value("isbi_jaccard") == pytest.approx(28 / 32)           # TP 28, FN 2, FP 2
+    assert s.value("recall") == 1.0                                    # per-tap matching does not see identities
+
+
+def test_isbi_leaves_out_border_beads_and_counts_spurious_tracks():
+    t = _truth(n=10, taps=2)
+    t.loc[t["particle"] == 0, "visible"] = 0.3                          # cut by the border: not scored
+    f = _as_found(t)
+    extra = f[f["particle"] == 1005].assign(particle=9999, x_um=lambda d: d["x_um"] + 1e5)
+    s = score(pd.concat([f, extra]), t, diameter_um=D, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+    assert s.value("isbi_tracks_truth") == 9 and s.value("isbi_tracks_spurious") == 1
+    assert s.value("isbi_alpha") == 1.0 and s.value("isbi_beta") == pytest.approx(18 / 20)
+
+
+def test_crb_rows_with_the_render_model():
+    from simulation.render import RenderParams
+
+    from validation.crb import crb_centre
+
+    p = RenderParams.preset("realistic", diameter_um=240.0)
+    t = _truth(n=20, taps=1)
+    f = _as_found(t, offset=(0.5, 0.0, 0.0))
+    s = score(f, t, diameter_um=240.0, voxel_um=(24, 12, 12), origin_um=(0, 0, 0), render_params=p)
+    crb = crb_centre(p)
+    assert s.value("crb_z_um") == pytest.approx(crb[0]) and s.value("crb_x_um") == pytest.approx(crb[2])
+    assert s.value("rmse_over_crb_x") == pytest.approx(0.5 / crb[2])
+    assert "crb_x_um" not in set(score(f, t, diameter_um=240.0, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
+                                 .table["metric"])
