@@ -93,8 +93,6 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     compare) of the beads' refinements over the two widths (Nelder-Mead in log
     space); each evaluation refits centres, radii and levels.
     """
-    from scipy.optimize import minimize
-
     c, r = np.asarray(centres, float), np.asarray(radii, float)
     dz, dy, dx = voxel_um
     # the best-seen beads near the middle of the stack, on a crop around them (each evaluation stays cheap)
@@ -117,16 +115,48 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     log_lo, log_hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
     pad = 3.5 * 2.0 * max(dz, dx) + 0.5 * max(dz, dx)  # one voxel set for every candidate, so costs compare
 
-    def cost(logs):
+    def refresh(logs):
+        # every bead of the crop refitted at these widths: the picked beads' neighbours must not be the
+        # stage-2 guesses (stale neighbours bias the widths upwards, ~10 %)
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
+                           n_sweeps=2, n_iter=4, noise=noise, roi_pad_um=pad)
+        ok = np.isfinite(res.centres).all(axis=1) & np.isfinite(res.radii)
+        return np.where(ok[:, None], res.centres, c), np.where(ok, res.radii, r)
+
+    def cost(logs, cc, rr):
+        sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
+        res = refine_stack(image, cc, rr, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
                            n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active)
         return float(np.nansum((res.rms**2 * res.nvox)[active]))
 
-    simplex = np.array([x0, x0 + [0.4, 0.0], x0 + [0.0, 0.4]])  # +-50 % steps: the default is tiny at log(1) = 0
-    opt = minimize(cost, x0, method="Nelder-Mead",
-                   options={"xatol": 0.02, "fatol": 1e-5, "maxiter": 60, "initial_simplex": simplex})
-    sz, sxy = np.exp(np.clip(opt.x, log_lo, log_hi))
+    # Quadratic model of the cost in (log sigma_z, log sigma_xy) on a 3 x 3 design, stepped to its minimum;
+    # the spacing shrinks 0.2 -> 0.07 -> 0.025 once the minimum lies inside the design (27 refinements
+    # when the start is within ~30 %; Nelder-Mead needed ~60 per round on the same scene because the
+    # cost is only piecewise smooth at the 1e-5 level).  The neighbours are refitted whenever the
+    # widths moved by more than 5 %.
+    g = np.array([(i, j) for i in (-1, 0, 1) for j in (-1, 0, 1)], float)
+    design = np.column_stack([np.ones(9), g, 0.5 * g[:, 0] ** 2, g[:, 0] * g[:, 1], 0.5 * g[:, 1] ** 2])
+    x = np.clip(x0, log_lo, log_hi)
+    spacings, k, x_fit = (0.2, 0.07, 0.025), 0, None
+    for _ in range(8):
+        h = spacings[k]
+        if x_fit is None or np.abs(x - x_fit).max() > 0.05:
+            cc, rr = refresh(x)
+            x_fit = x
+        f = np.array([cost(x + h * gi, cc, rr) for gi in g])
+        coef = np.linalg.lstsq(design, f, rcond=None)[0]
+        grad, hess = coef[1:3], np.array([[coef[3], coef[4]], [coef[4], coef[5]]])
+        if np.all(np.linalg.eigvalsh(hess) > 0):
+            move = np.clip(-np.linalg.solve(hess, grad), -2.0, 2.0)
+        else:                         # not convex here: go to the best design point
+            move = g[int(np.argmin(f))]
+        x = np.clip(x + h * move, log_lo, log_hi)
+        if np.abs(move).max() < 1.0:  # the minimum was inside the design: refine
+            k += 1
+            if k == len(spacings):
+                break
+    sz, sxy = np.exp(np.clip(x, log_lo, log_hi))
     return float(sz), float(sxy)
 
 

@@ -131,3 +131,19 @@ def test_parallel_blocks_on_a_local_dask_cluster_match_serial(tmp_path):
     np.testing.assert_allclose(a, b, atol=0.1)   # micrometres: cold and warm fits meet at the same optimum
     assert par.positions.particle.nunique() == 8
     assert list(par.jumps.tap) == list(serial.jumps.tap) == [2]
+
+
+@pytest.mark.parametrize("psf", [(24.0, 12.0), (40.0, 20.0)])
+def test_estimate_psf_recovers_the_widths_of_a_model_stack(psf):
+    """The fitted (sigma_z, sigma_xy) of a noisy model stack lie within 4 % of the widths it was made with,
+    starting from the voxel size (the default start), from beads 5 um off their true centres."""
+    from tracking.locate import estimate_psf
+
+    rng = np.random.default_rng(3)
+    c = _scene()[0]
+    f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=psf), 0, 1)
+    img = 100.0 + 200.0 * f + rng.normal(0, 1, SHAPE) * np.sqrt(16 + 400 * f)
+    start = c + rng.normal(0, 5.0, c.shape)
+    sz, sxy = estimate_psf(img, start, np.full(len(c), R + 4.0), voxel_um=VOX, origin_um=(0.0, 0.0, 0.0),
+                           noise=(16.0, 2.0))
+    assert sz == pytest.approx(psf[0], rel=0.04) and sxy == pytest.approx(psf[1], rel=0.04)
