@@ -1,0 +1,157 @@
+"""The stress sweep's quick subset: graceful degradation (no NaN, no crash), known answers, outputs and CLI.
+
+Every quick case runs once (cached); the weaknesses the sweep found are strict
+xfails naming the case, so that a fix in the tracker or the simulator shows up
+here as an XPASS to be removed.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import math
+import warnings
+
+import numpy as np
+import pytest
+
+from acquisition.errors import ParameterError
+from validation.stress import COLUMNS, STATUSES, Case, StressConfig, _classify, _sim_case, cases, run_case
+
+CFG = StressConfig(quick=True)
+QUICK = {c.name: c for c in cases(CFG)}
+GRACEFUL = ("ok", "warned", "refused")
+
+#: Weaknesses found by the sweep (reported to the owners of tracking/ and simulation/).
+KNOWN_WEAK = {
+    "SNR 2": "the tracker finds no bead at SNR 2 (CRB 0.001 D) and says nothing",
+    "PSF sigma_xy 0.1 D": "centre RMSE ~0.005 D, ~12x the CRB, with no warning",
+    "bead 8 px": "centre RMSE ~0.026 D at 8 px per D (CRB 0.008 D), no warning that the voxels are too coarse",
+    "N 64 in the smallest accepted box (6.4 R)": "initial_packing returns overlapping spheres; do_tap raises RuntimeError",
+    "2000 taps at N 64 (box 7 R, ~4 layers)": "taps hit the sweep cap with no warning (only phi.csv's capped column)",
+}
+NO_CRASH_EXCEPT = {"N 64 in the smallest accepted box (6.4 R)"}
+
+
+@functools.lru_cache(maxsize=None)
+def _row(name: str) -> dict:
+    return run_case(QUICK[name], CFG)
+
+
+def test_the_quick_sweep_covers_every_axis_of_the_issue():
+    groups = {c.group for c in QUICK.values()}
+    assert groups >= {"photons", "psf", "anisotropy", "bead size", "dtype", "saturation", "geometry", "empty",
+                      "sim eps", "sim N", "sim long"}
+    full = {c.name for c in cases(StressConfig())}
+    assert {"SNR 2", "PSF sigma_xy 0.3 D", "voxel dz/dx 4", "bead 8 px", "bead 100 px", "input uint8", "input uint16",
+            "input float32", "eps 0", "eps 0.5", "N 1", "N 16384", "100000 taps at N 64 (box 7 R, ~4 layers)"} <= full
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_WEAK[n]))
+                                  if n in KNOWN_WEAK else n for n in QUICK])
+def test_quick_case_degrades_gracefully(name):
+    row = _row(name)
+    assert row["status"] in GRACEFUL, f"{name}: {row['status']} ({row['failure']})"
+
+
+@pytest.mark.parametrize("name", [n for n in QUICK if n not in NO_CRASH_EXCEPT])
+def test_no_case_crashes_or_returns_nan(name):
+    row = _row(name)
+    assert row["status"] not in ("nan", "crash"), f"{name}: {row['failure']}"
+    for k in ("rmse_um", "recall", "precision"):   # the numbers a row holds are numbers or NaN, never inf
+        assert not (isinstance(row[k], float) and math.isinf(row[k]))
+
+
+@pytest.mark.parametrize("name", ["SNR 10", "voxel dz/dx 4", "input uint8", "input float32 [0,1]",
+                                  "saturation at 0.9 x fluid", "one bead touching all six faces",
+                                  "simple cubic lattice of touching beads (27)"])
+def test_accurate_cases_reach_the_design_target_near_the_bound(name):
+    """All beads, centre RMSE under 0.001 D and within 2.5x the isolated-bead Cramer-Rao bound."""
+    row = _row(name)
+    assert row["status"] == "ok" and row["recall"] == 1.0 and row["precision"] == 1.0
+    assert row["rmse_D"] < 1e-3
+    assert 0.5 < row["rmse_over_crb"] < 2.5
+
+
+def test_lost_accuracy_is_measured_against_the_bound():
+    """SNR 2 loses every bead; 8 px beads keep them all but miss the target by 25x (3x the CRB)."""
+    snr2, px8 = _row("SNR 2"), _row("bead 8 px")
+    assert snr2["recall"] == 0.0 and snr2["n_found"] == 0 and "recall 0.00" in snr2["failure"]
+    assert px8["recall"] == 1.0 and px8["rmse_D"] > 0.01 and px8["rmse_over_crb"] > 1.0
+    assert snr2["crb_um"] > 5 * _row("SNR 10")["crb_um"]
+
+
+def test_a_bead_too_small_is_refused_clearly():
+    row = _row("bead 5 px (below the tracker's 6)")
+    assert row["status"] == "refused" and "at least 6" in row["failure"]
+
+
+@pytest.mark.parametrize("name", ["empty stack: fluid + noise", "empty stack: zeros"])
+def test_empty_stacks_give_no_beads(name):
+    row = _row(name)
+    assert row["status"] == "ok" and row["n_found"] == 0
+
+
+def test_simulator_extremes_known_answers():
+    """eps = 0 moves nothing (Phi unchanged, displacement exactly 0); eps = 0.5 keeps the hard-sphere invariants."""
+    still = _sim_case(CFG, n=256, eps=0.0, taps=5)["sim"]
+    assert still["max_mean_disp_D"] == 0.0 and still["phi_last"] == still["phi_first"]
+    big = _sim_case(CFG, n=256, eps=0.5, taps=5)["sim"]
+    assert big["max_mean_disp_D"] > 0.01 and big["min_gap_R"] > -1e-9 and big["lowest_centre_R"] >= 1.0 - 1e-9
+    assert np.isfinite(big["phi_last"]) and 0.3 < big["phi_last"] < 0.66
+    one = _sim_case(CFG, n=1, eps=0.05, taps=5)["sim"]
+    assert one["lowest_centre_R"] == pytest.approx(1.0) and one["max_mean_disp_D"] == 0.0   # on the floor, stays
+
+
+def test_classification_rules():
+    cfg = StressConfig()
+    case = Case("photons", "x", "snr", 1.0, None)
+    good = {"recall": 1.0, "precision": 1.0, "rmse_D": 1e-4, "n_accuracy_warnings": 0}
+    assert _classify(good, case, cfg) == ("ok", "")
+    bad = dict(good, rmse_D=0.01, crb_um=6.0)
+    assert _classify(bad, case, cfg) == ("silent", "RMSE 0.01 D, CRB 0.01 D")
+    assert _classify(dict(bad, n_accuracy_warnings=1), case, cfg)[0] == "warned"
+    assert _classify(dict(good, recall=0.5), case, cfg) == ("silent", "recall 0.50")
+    assert _classify(dict(good, nan=True), case, cfg)[0] == "nan"
+    sim = Case("sim N", "y", "N", 1, None)
+    assert _classify({"sim_bad": ["overlap"], "n_accuracy_warnings": 0}, sim, cfg) == ("silent", "overlap")
+
+
+def test_run_case_records_warnings_and_crashes():
+    def warns(config):
+        warnings.warn("accuracy is lost here", UserWarning)
+        np.zeros(1) / 0.0                                     # numpy noise: recorded, not an accuracy warning
+        return {"recall": 1.0, "precision": 1.0, "rmse_D": 0.01}
+
+    def crashes(config):
+        raise KeyError("boom")
+
+    def refuses(config):
+        raise ParameterError("bead too small. Fix: use smaller voxels")
+
+    row = run_case(Case("photons", "w", "snr", 1.0, warns), CFG)
+    assert row["status"] == "warned" and row["n_warnings"] == 2 and "RuntimeWarning" in row["warnings"]
+    assert run_case(Case("photons", "c", "snr", 1.0, crashes), CFG)["status"] == "crash"
+    r = run_case(Case("photons", "r", "snr", 1.0, refuses), CFG)
+    assert r["status"] == "refused" and r["failure"].startswith("bead too small")
+    assert set(STATUSES) >= {row["status"], r["status"]}
+
+
+def test_cli_writes_table_markdown_plot_and_config(tmp_path):
+    import pandas as pd
+
+    from validation.cli import build_parser
+
+    out = tmp_path / "stress"
+    args = build_parser().parse_args(["bench", "stress", "--quick", "--only", "N 1", "--out", str(out), "--no-crb"])
+    assert args.func(args) == 0
+    table = pd.read_csv(out / "stress.csv")
+    assert list(table.columns) == COLUMNS and list(table["case"]) == ["N 1"] and list(table["status"]) == ["ok"]
+    md = (out / "stress.md").read_text()
+    assert "| sim N | N 1 | ok |" in md and "1 cases; ok: 1." in md
+    assert (out / "stress.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    saved = json.loads((out / "stress.json").read_text())
+    assert saved["config"]["quick"] is True and saved["config"]["only"] == "N 1"
+    bad = build_parser().parse_args(["bench", "stress", "--only", "no such case", "--out", str(out)])
+    with pytest.raises(ParameterError, match="matches no case"):
+        bad.func(bad)
