@@ -124,6 +124,47 @@ def _common_taps(t_tap, t_inv, n_x, f_tap, f_inv, n_y, ci, cj) -> np.ndarray:
     return np.asarray(both[ci, cj]).ravel()
 
 
+def _assign(n_x, n_y, ci, cj, pair_cost, dummy):
+    """Optimal pairing of truth tracks with found tracks or their own dummy; returns (rows, cols, costs) of pairs.
+
+    Only candidate pairs cheaper than the truth track's dummy can be in an
+    optimal pairing; they split into connected groups (a truth and a found
+    track in the same group when a chain of candidates links them), each
+    solved on its own dense matrix of found tracks plus one dummy per row.
+    """
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    keep = pair_cost < dummy[ci]
+    ci, cj, pc = ci[keep], cj[keep], pair_cost[keep]
+    empty = np.zeros(0, np.int64)
+    if len(ci) == 0:
+        return empty, empty, np.zeros(0)
+    n = n_x + n_y
+    graph = coo_matrix((np.ones(len(ci)), (ci, n_x + cj)), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    edge_label = label[ci]
+    order = np.argsort(edge_label, kind="stable")
+    bounds = np.flatnonzero(np.diff(edge_label[order])) + 1
+    out_r, out_c, out_cost = [], [], []
+    for grp in np.split(order, bounds):
+        r_ids, r_loc = np.unique(ci[grp], return_inverse=True)
+        c_ids, c_loc = np.unique(cj[grp], return_inverse=True)
+        nr, nc = len(r_ids), len(c_ids)
+        big = float(dummy[r_ids].max()) * 4.0 + 1.0
+        cost = np.full((nr, nc + nr), big)
+        cost[:, nc:][np.arange(nr), np.arange(nr)] = dummy[r_ids]
+        cost[r_loc, c_loc] = pc[grp]
+        rr, cc = linear_sum_assignment(cost)
+        real = cc < nc
+        real[real] = cost[rr[real], cc[real]] < dummy[r_ids[rr[real]]]   # ties go to the dummy
+        out_r.append(r_ids[rr[real]])
+        out_c.append(c_ids[cc[real]])
+        out_cost.append(cost[rr[real], cc[real]])
+    return np.concatenate(out_r), np.concatenate(out_c), np.concatenate(out_cost)
+
+
 def track_distance(x: pd.DataFrame, y: pd.DataFrame, gate_um: float) -> float:
     """Gated distance between two single tracks (``tap, x_um, y_um, z_um``), micrometres.
 
@@ -168,10 +209,10 @@ def isbi_scores(truth: pd.DataFrame, found: pd.DataFrame, *, gate_um: float, tru
     pairs that come within the gate somewhere are candidates; the others
     are never better than the dummy.  The assignment (scipy's
     ``linear_sum_assignment``) runs on the truth tracks against the found
-    tracks plus one dummy per truth track.
+    tracks plus one dummy per truth track, separately on each connected
+    group of candidate pairs (the problem splits exactly; thousands of
+    tracks stay cheap).
     """
-    from scipy.optimize import linear_sum_assignment
-
     if not (math.isfinite(gate_um) and gate_um > 0):
         raise ParameterError(f"gate_um = {gate_um!r}: the gate must be a positive distance in um (0.5 R)")
     t = _check(truth, "truth", truth_track)
@@ -196,21 +237,12 @@ def isbi_scores(truth: pd.DataFrame, found: pd.DataFrame, *, gate_um: float, tru
     hits = np.bincount(kinv).astype(np.int64)
     ci, cj = ukey // ny1, ukey % ny1
     common = _common_taps(t["tap"].to_numpy(), t_inv, n_x, f["tap"].to_numpy(), f_inv, n_y, ci, cj)
-    # cost matrix: found tracks, then one dummy per truth track (only its own dummy is usable); a pair that
-    # never comes within the gate is at eps * |union of taps| >= its dummy, so it is priced out
     dummy = eps * nt
-    big = 2.0 * (float(dummy.max()) + eps * float(nf.max() if n_y else 0.0)) + 1.0
-    cost = np.full((n_x, n_y + n_x), big)
-    if n_y:
-        cost[:, :n_y] = dummy[:, None] + eps
-        cost[ci, cj] = eps * (nt[ci] + nf[cj] - common) - gains
-    cost[np.arange(n_x), n_y + np.arange(n_x)] = dummy
-    rows, cols = linear_sum_assignment(cost)
-    # a real pair is kept only where it beats the dummy (ties go to the dummy: no shared point)
-    real = cols < n_y
-    real[real] = cost[rows[real], cols[real]] < dummy[rows[real]]
-    d_pair = float(np.where(real, cost[rows, cols], dummy[rows]).sum())
-    paired_t, paired_f = rows[real], cols[real]
+    pair_cost = eps * (nt[ci] + nf[cj] - common) - gains
+    paired_t, paired_f, paired_cost = _assign(n_x, n_y, ci, cj, pair_cost, dummy)
+    unpaired = np.ones(n_x, bool)
+    unpaired[paired_t] = False
+    d_pair = float(paired_cost.sum() + dummy[unpaired].sum())
     lookup = dict(zip(zip(ci.tolist(), cj.tolist()), hits.tolist()))
     tp = int(sum(lookup.get((a, b), 0) for a, b in zip(paired_t.tolist(), paired_f.tolist())))
     spurious = np.ones(n_y, bool)
@@ -220,7 +252,7 @@ def isbi_scores(truth: pd.DataFrame, found: pd.DataFrame, *, gate_um: float, tru
     fn, fp = n_pts_t - tp, n_pts_f - tp
     alpha = 1.0 - d_pair / d_dummy
     beta = (d_dummy - d_pair) / (d_dummy + d_spur)
-    n_pair = int(real.sum())
+    n_pair = int(len(paired_t))
     jac_t = n_pair / (n_pair + (n_x - n_pair) + int(spurious.sum()))
     jac_p = tp / (tp + fn + fp) if tp + fn + fp else math.nan
     pairs_out = pd.DataFrame({"truth_track": t_ids[paired_t], "found_track": f_ids[paired_f]})

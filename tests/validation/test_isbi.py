@@ -124,3 +124,32 @@ def test_bad_tables_are_refused():
         isbi_scores(pd.concat([t, t]), t, gate_um=EPS)
     with pytest.raises(ParameterError, match="lacks columns"):
         isbi_scores(t.drop(columns="z_um"), t, gate_um=EPS)
+
+
+def test_thousands_of_tracks_split_into_small_problems():
+    """3000 tracks x 10 taps, 1 % of the points dropped and 30 ids swapped: fast, and the counts come out exact."""
+    import time
+
+    rng = np.random.default_rng(9)
+    n, taps = 3000, 10
+    base = np.stack(np.meshgrid(np.arange(15), np.arange(20), np.arange(10), indexing="ij"), -1).reshape(-1, 3) * 700.0
+    tap = np.repeat(np.arange(taps), n)
+    pos = np.tile(base, (taps, 1)) + rng.normal(0, 3, (n * taps, 3))
+    t = pd.DataFrame({"tap": tap, "particle": np.tile(np.arange(n), taps), "x_um": pos[:, 0], "y_um": pos[:, 1],
+                      "z_um": pos[:, 2]})
+    f = t.copy()
+    drop = rng.choice(len(f), size=300, replace=False)
+    f = f.drop(index=drop)
+    # swap the ids of 30 pairs of tracks at the last tap (tracks whose last point is kept)
+    last = f[f["tap"] == taps - 1]
+    ids = rng.permutation(last["particle"].to_numpy())[:60]
+    swap = dict(zip(ids[:30], ids[30:])) | dict(zip(ids[30:], ids[:30]))
+    sel = (f["tap"] == taps - 1) & f["particle"].isin(ids)
+    f.loc[sel, "particle"] = f.loc[sel, "particle"].map(swap)
+    t0 = time.perf_counter()
+    s = isbi_scores(t, f, gate_um=EPS)
+    assert time.perf_counter() - t0 < 20.0
+    total = n * taps                       # each drop and each swapped track costs one eps
+    assert s.alpha == pytest.approx(1 - 360 / total) and s.beta == pytest.approx(s.alpha)
+    assert (s.tp_points, s.fn_points, s.fp_points) == (total - 360, 360, 60)
+    assert s.n_paired == n and s.n_spurious == 0
