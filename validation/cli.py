@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "simulation._render_cli",
     "tracking._cli",
     "validation._cli",
+    "validation._paper_cli",
 )
 
 
