@@ -674,10 +674,23 @@ def plot(table, path) -> None:
         crb = g["crb_um"].astype(float).to_numpy() / D_UM
         if positive(crb):
             ax.plot(x, crb, ":", color="k", label="CRB (isolated bead)")
+        lost = ~np.isfinite(err)
+        if lost.any():   # nothing matched: no error to draw, a cross above the curves instead
+            vals = np.r_[err[~lost], crb[np.isfinite(crb)]]
+            top = 3.0 * float(np.max(vals[vals > 0])) if positive(vals) else 1.0
+            refused = lost & (g["status"].to_numpy() == "refused")
+            for sel, colour, label in ((lost & ~refused, "tab:red", "no bead matched"),
+                                       (refused, "tab:blue", "refused (clear error)")):
+                if sel.any():
+                    ax.scatter(x[sel], np.full(sel.sum(), top), marker="X", s=70, color=colour, zorder=4, label=label)
         if positive(err) or positive(crb):
             ax.set_yscale("log")
         if group in ("photons", "bead size") and positive(x):
+            from matplotlib.ticker import NullFormatter, ScalarFormatter
+
             ax.set_xscale("log")
+            ax.xaxis.set_major_formatter(ScalarFormatter())
+            ax.xaxis.set_minor_formatter(NullFormatter())
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     # categorical cases: one row each, coloured by status
