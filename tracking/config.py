@@ -52,6 +52,10 @@ class TrackConfig:
         Neighbours lost plus gained (Delaunay) for the cage test to count as broken.
     workers : int
         Parallel workers (dask processes); 1 runs in this process.
+    max_shift_D : float
+        Largest rigid stage shift between taps looked for by the registration,
+        in D along each axis (a bound keeps an ordered packing from registering
+        one bead spacing off; raise it if the stage really moves that far).
     """
 
     diameter_um: float | None = None
@@ -69,6 +73,7 @@ class TrackConfig:
     jump_min_D: float = 0.1
     cage_min_change: int = 2
     workers: int = 1
+    max_shift_D: float = 0.5
 
     def __post_init__(self):
         def positive(name, allow_none=False):
@@ -79,7 +84,7 @@ class TrackConfig:
                 raise ParameterError(f"{name}={v!r} must be a positive number")
 
         positive("diameter_um", allow_none=True)
-        for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible"):
+        for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
             positive(name)
         for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers"):
             v = getattr(self, name)

@@ -22,18 +22,65 @@ __all__ = ["register_shift", "link_taps", "layer_drift"]
 log = logging.getLogger(__name__)
 
 
-def register_shift(prev_norm, norm, voxel_um) -> np.ndarray:
+def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None) -> np.ndarray:
     """Rigid shift (z, y, x) in µm that maps the previous tap's image onto this one.
 
-    Phase correlation with 1/10-voxel upsampling on the normalised images; the
+    Phase correlation of the normalised images, its peak searched within
+    ``max_shift_um`` of zero along every axis and located to sub-voxel precision
+    by a parabola through the peak and its two neighbours per axis.  The
     packing's own motion between taps is a tiny fraction of a voxel on average,
-    so what is measured is the stage motion.
-    """
-    from skimage.registration import phase_cross_correlation
+    so what is measured is the stage motion.  The bound matters: a packing
+    with crystalline order correlates with itself shifted by one bead spacing
+    almost as well as unshifted, and an unbounded peak search can pick that.
 
-    shift, _, _ = phase_cross_correlation(np.asarray(norm, np.float32), np.asarray(prev_norm, np.float32),
-                                          upsample_factor=10, normalization=None)
-    return np.asarray(shift, float) * np.asarray(voxel_um, float)[-len(shift):]
+    Parameters
+    ----------
+    prev_norm, norm : ndarray
+        Normalised images (same shape) of the previous and this tap.
+    voxel_um : sequence of float
+        Voxel size per axis, micrometres.
+    max_shift_um : float, optional
+        Largest stage shift looked for along any axis, micrometres (default:
+        any shift up to half the image).
+
+    Returns
+    -------
+    ndarray
+        Shift in micrometres per axis.
+    """
+    from scipy import fft
+
+    a = np.asarray(prev_norm, np.float32)
+    b = np.asarray(norm, np.float32)
+    if a.shape != b.shape:
+        raise ValueError(f"register_shift: images differ in shape {a.shape} vs {b.shape}")
+    vox = np.asarray(voxel_um, float)[-a.ndim:]
+    fa = fft.rfftn(a - a.mean(), workers=-1)
+    fb = fft.rfftn(b - b.mean(), workers=-1)
+    cross = fb * np.conj(fa)
+    cross /= np.maximum(np.abs(cross), 1e-12 * np.abs(cross).max() + 1e-30)
+    corr = fft.irfftn(cross, s=a.shape, workers=-1)
+    del fa, fb, cross
+    n = np.asarray(a.shape)
+    lim = n // 2 if max_shift_um is None else np.minimum(n // 2, np.floor(max_shift_um / vox).astype(int))
+    # the search box around zero shift (indices wrap: negative shifts sit at the end of each axis)
+    idx = np.ix_(*[np.arange(-int(m), int(m) + 1) % int(s) for m, s in zip(lim, n)])
+    box = corr[idx]
+    k = np.array(np.unravel_index(int(np.argmax(box)), box.shape))
+    shift = (k - lim).astype(float)
+    for ax in range(a.ndim):            # sub-voxel: parabola through the peak and its neighbours
+        if n[ax] < 3:
+            continue
+        pos = [int(v) % int(s) for v, s in zip(k - lim, n)]
+        vals = []
+        for d in (-1, 0, 1):
+            q = list(pos)
+            q[ax] = (q[ax] + d) % int(n[ax])
+            vals.append(float(corr[tuple(q)]))
+        den = vals[0] - 2 * vals[1] + vals[2]
+        if den < 0:
+            shift[ax] += float(np.clip(0.5 * (vals[0] - vals[2]) / den, -0.5, 0.5))
+    return shift * vox
 
 
 def _layers(z_um, diameter_um, layer_D, z0=None):

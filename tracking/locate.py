@@ -113,21 +113,22 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     c, r = c[near], r[near]
     x0 = np.log([start[0] or dz, start[1] or dx])
     log_lo, log_hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
-    pad = 3.5 * 2.0 * max(dz, dx) + 0.5 * max(dz, dx)  # one voxel set for every candidate, so costs compare
 
-    def refresh(logs):
+    def refresh(logs, pad):
         # every bead of the crop refitted at these widths: the picked beads' neighbours must not be the
         # stage-2 guesses (stale neighbours bias the widths upwards, ~10 %)
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
                            n_sweeps=2, n_iter=4, noise=noise, roi_pad_um=pad)
-        ok = np.isfinite(res.centres).all(axis=1) & np.isfinite(res.radii)
-        return np.where(ok[:, None], res.centres, c), np.where(ok, res.radii, r)
+        ok = np.isfinite(res.centres).all(axis=1) & np.isfinite(res.radii) & np.isfinite(res.levels).all(axis=1)
+        lv0 = np.median(res.levels[ok], axis=0) if ok.any() else res.levels[0]
+        return (np.where(ok[:, None], res.centres, c), np.where(ok, res.radii, r),
+                np.where(ok[:, None], res.levels, lv0))
 
-    def cost(logs, cc, rr):
+    def cost(logs, cc, rr, lv, pad):
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, cc, rr, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
-                           n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active)
+                           n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active, levels=lv)
         return float(np.nansum((res.rms**2 * res.nvox)[active]))
 
     # Quadratic model of the cost in (log sigma_z, log sigma_xy) on a 3 x 3 design, stepped to its minimum;
@@ -141,10 +142,13 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     spacings, k, x_fit = (0.2, 0.07, 0.025), 0, None
     for _ in range(8):
         h = spacings[k]
+        # one voxel set for every design point of a round (so their costs compare), reaching 3.5 of the
+        # widest blur the round can try
+        pad = 3.5 * float(np.exp(x + 3 * h).max()) + 0.5 * max(dz, dx)
         if x_fit is None or np.abs(x - x_fit).max() > 0.05:
-            cc, rr = refresh(x)
+            cc, rr, lv = refresh(x, pad)
             x_fit = x
-        f = np.array([cost(x + h * gi, cc, rr) for gi in g])
+        f = np.array([cost(x + h * gi, cc, rr, lv, pad) for gi in g])
         coef = np.linalg.lstsq(design, f, rcond=None)[0]
         grad, hess = coef[1:3], np.array([[coef[3], coef[4]], [coef[4], coef[5]]])
         if np.all(np.linalg.eigvalsh(hess) > 0):

@@ -269,7 +269,8 @@ class _BlockRunner:
             if self.prev_norm is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
                 pimg = seq[self.prev_index]
                 self.prev_norm = normalise(pimg, fluid_levels(pimg))
-            shift = register_shift(self.prev_norm, norm, seq.voxel_um)
+            shift = register_shift(self.prev_norm, norm, seq.voxel_um,
+                                   max_shift_um=self.config.max_shift_D * 2 * self.radius)
             # the stage moved: carry the previous beads along (sub-voxel shifts are left to the warm fit)
             if np.any(np.abs(shift) > 0.5 * np.asarray(seq.voxel_um)):
                 use_prev = self.prev.copy()

@@ -218,8 +218,9 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         Gauss-Newton iterations per bead per sweep.
     fit_radius : bool
         Fit each bead's radius (else keep ``radii_um``).
-    levels : array (N, 3), optional
-        Starting intensity levels (a, b0, b1); estimated from the image if omitted.
+    levels : array (N, 5), optional
+        Starting intensity levels (a, b0, bz, by, bx), e.g. ``RefineResult.levels``
+        of an earlier call; estimated from the image's percentiles if omitted.
     active : array of bool (N,), optional
         Beads to fit; the others are frozen obstacles (warm starts).
     noise : (v0, v1), optional

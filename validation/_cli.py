@@ -1,4 +1,4 @@
-"""Subcommands owned by the validation package: ``bench`` (and later validate, paper, demo)."""
+"""Subcommands owned by the validation package: ``demo``, ``validate`` and ``bench``."""
 
 from __future__ import annotations
 
@@ -26,18 +26,55 @@ def _available_benchmarks():
         yield name, module
 
 
-def _demo_placeholder(args) -> int:
-    print("tapjump demo: the end-to-end demo (simulate -> render -> track -> score) is not built yet.\n"
-          "What works today is listed below; see README.md.\n")
-    from .cli import build_parser
+def _demo(args) -> int:
+    from .demo import DemoConfig, format_report, run_demo
 
-    build_parser().print_help()
+    cfg = DemoConfig(seed=args.seed)
+    res, seconds = run_demo(cfg, args.out, progress=not args.quiet)
+    print(format_report(res, seconds, args.out))
     return 0
 
 
+def _validate(args) -> int:
+    from tracking import TrackConfig
+
+    from .validate import markdown_table, validate
+
+    cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers)
+    res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
+    print(markdown_table(res.summary()))
+    print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")
+    return 0
+
+
+def _pair(text: str):
+    from acquisition.errors import ParameterError
+
+    try:
+        a, b = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ParameterError(f"--psf-um {text!r}: give two widths sigma_z,sigma_xy in um, e.g. 24,12") from None
+    return (a, b)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    d = sub.add_parser("demo", help="the end-to-end demo (not built yet: prints what works)")
-    d.set_defaults(func=_demo_placeholder)
+    d = sub.add_parser("demo", help="simulate a small packing, render it, track it and score it (< 2 min)",
+                       description="The end-to-end demo: 256 beads tapped 30 times, the taps around a jump "
+                                   "imaged with the realistic preset, tracked, and scored against the truth.")
+    d.add_argument("--out", default="tapjump-demo", help="output folder (default ./tapjump-demo)")
+    d.add_argument("--seed", type=int, default=1, help="simulation and noise seed (default 1)")
+    d.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    d.set_defaults(func=_demo)
+    v = sub.add_parser("validate", help="track a rendered sequence and score it against its truth.parquet",
+                       description="Track a sequence written by `tapjump render` and score positions, links and "
+                                   "jumps against its ground truth; prints and saves the table.")
+    v.add_argument("seq", help="rendered sequence folder (with truth.parquet and render.json)")
+    v.add_argument("--out", help="output folder (default SEQ-validate beside it)")
+    v.add_argument("--psf-um", type=_pair, metavar="SZ,SXY", help="PSF widths in um (default: fitted)")
+    v.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
+    v.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    v.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    v.set_defaults(func=_validate)
     p = sub.add_parser("bench", help="run a benchmark (speed and accuracy figures, not a test)",
                        description="Benchmarks print and save their figures; run one by name.")
     bsub = p.add_subparsers(dest="benchmark", metavar="BENCHMARK")
