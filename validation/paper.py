@@ -366,13 +366,15 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
             rows.append(row)
             if status != "done":
                 todo.append((row, sc, p))
+    todo.sort(key=lambda item: (item[0]["seed"], MODES.index(item[0]["mode"])))  # seed 1 of both modes first
     if todo:
         nw = max(1, min(int(workers or os.cpu_count() or 1), len(todo)))
         tasks = [dask.delayed(_simulate_task, pure=False)(sc.to_dict(), str(p)) for _, sc, p in todo]
         watcher = _TapWatcher([p for _, _, p in todo], total=cfg.taps * len(todo), progress=progress)
         watcher.start()
         try:
-            results = dask.compute(*tasks, scheduler="processes", num_workers=nw)
+            # chunksize 1: dask batches 6 tasks per worker by default, which would run them one after another
+            results = dask.compute(*tasks, scheduler="processes", num_workers=nw, chunksize=1)
         finally:
             watcher.close()
         for (row, _, _), res in zip(todo, results):
