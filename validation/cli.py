@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "simulation._cli",
     "simulation._render_cli",
     "tracking._cli",
+    "tracking.analysis._cli",
     "validation._cli",
     "validation._paper_cli",
 )

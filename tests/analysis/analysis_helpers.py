@@ -36,3 +36,28 @@ def lattice(kind="fcc", n=6, spacing_um=D):
         return base
     h = 0.5 * spacing_um
     return np.concatenate([base, base + [h, h, 0], base + [h, 0, h], base + [0, h, h]])
+
+
+def relabel_to_truth(found: pd.DataFrame, truth: pd.DataFrame, gate_um: float):
+    """Tracker rows relabelled with the truth particle they match, and the matching truth rows.
+
+    Per tap, optimal one-to-one matching within ``gate_um`` (:func:`validation.score.match_tap`);
+    each tracker particle takes the truth particle it matches most often, and only the (tap,
+    particle) rows where that match holds are kept, in both tables.
+    """
+    from validation.score import match_tap
+
+    pairs = []
+    for t, f in found.groupby("tap"):
+        tr = truth[truth["tap"] == t]
+        i, j = match_tap(f.reset_index(drop=True), tr.reset_index(drop=True), gate_um)
+        pairs.append(pd.DataFrame({"tap": t, "found": f["particle"].to_numpy()[i], "true": tr["particle"].to_numpy()[j]}))
+    pairs = pd.concat(pairs, ignore_index=True)
+    best = pairs.groupby(["found", "true"]).size().reset_index(name="n").sort_values("n", ascending=False)
+    best = best.drop_duplicates("found").drop_duplicates("true")
+    pairs = pairs.merge(best[["found", "true"]], on=["found", "true"])
+    f = found.merge(pairs, left_on=["tap", "particle"], right_on=["tap", "found"])
+    f = f.assign(particle=f["true"]).drop(columns=["found", "true"])
+    tr = truth.merge(pairs[["tap", "true"]], left_on=["tap", "particle"], right_on=["tap", "true"]).drop(columns="true")
+    key = ["tap", "particle"]
+    return (f.sort_values(key).reset_index(drop=True), tr.sort_values(key).reset_index(drop=True))

@@ -1,0 +1,62 @@
+"""Subcommands of the analysis: ``analyze`` and ``view`` (imports only argparse at module level)."""
+
+from __future__ import annotations
+
+import json
+
+
+def _analyze(args) -> int:
+    from .config import AnalysisConfig
+    from .report import analyze
+
+    over = {}
+    for item in args.set or []:
+        key, _, value = item.partition("=")
+        try:
+            over[key.strip()] = json.loads(value)
+        except ValueError:
+            over[key.strip()] = value
+    if args.diameter_um is not None:
+        over["diameter_um"] = args.diameter_um
+    base = AnalysisConfig().to_dict()
+    base.update(over)
+    cfg = AnalysisConfig.from_dict(base)
+    res = analyze(args.dir, args.out, config=cfg, taplog=args.taplog, sequence=args.seq, progress=not args.quiet,
+                  gallery=not args.no_gallery)
+    s = res.summary
+    print(f"{s['n_images']} images, {s['n_particles']} beads; {s['jumps']['n_jumps']} jumps "
+          f"({s['jumps']['source'].split(' (')[0]})")
+    for n in res.notes:
+        print(f"note: {n}")
+    print(f"wrote {res.out}/report.md with its tables and figures")
+    return 0
+
+
+def _view(args) -> int:
+    from .view import view
+
+    view(args.dir, sequence=args.seq)
+    return 0
+
+
+def register(sub) -> None:
+    p = sub.add_parser("analyze", help="physics of a tracked sequence: MSD, van Hove, jumps, Voronoi, gallery, report",
+                       description="Compute the MSD (raw and per-layer drift removed), the displacement distributions "
+                                   "with alpha_2, the jump statistics (against Gamma with --taplog), the Voronoi packing "
+                                   "fraction and cage breaks, a gallery of every jump and one report, from the output "
+                                   "of `tapjump track` (or a simulation run, or a rendered sequence's truth).")
+    p.add_argument("dir", help="output folder of tapjump track (or a simulation run / rendered sequence folder)")
+    p.add_argument("--out", help="output folder (default DIR/analysis)")
+    p.add_argument("--taplog", help="accelerometer log (CSV): Gamma per tap for the jump rate")
+    p.add_argument("--seq", help="the image sequence, when not where DIR/run.json says")
+    p.add_argument("--diameter-um", type=float, help="bead diameter D in µm (default from run.json, else 600)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="analysis parameter (AnalysisConfig field), e.g. --set layer_D=2 --set 'fit_ranges=[[1,5]]'")
+    p.add_argument("--no-gallery", action="store_true", help="skip the jump gallery")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_analyze)
+
+    v = sub.add_parser("view", help="open the stacks with beads, tracks and jumps in napari (optional extra)")
+    v.add_argument("dir", help="output folder of tapjump track")
+    v.add_argument("--seq", help="the image sequence, when not where DIR/run.json says")
+    v.set_defaults(func=_view)
