@@ -46,8 +46,8 @@ class AnalysisConfig:
     gamma_bins : int
         Bins of Gamma for the jump rate.
     edge_D : float
-        Voronoi cells of beads closer than this to the convex hull of the tap's centres are
-        boundary cells and excluded.
+        Besides the cells that reach beyond the convex hull of the tap's centres (always excluded as
+        boundary cells), exclude the beads closer than this to that hull, D.
     neighbour_cut_D : float
         Delaunay edges longer than this are not neighbours (cage test).
     cage_min_change : int
@@ -72,7 +72,7 @@ class AnalysisConfig:
     early_taps: int = 250
     lift_off_gamma: float = 1.0
     gamma_bins: int = 8
-    edge_D: float = 1.0
+    edge_D: float = 0.0
     neighbour_cut_D: float = 1.5
     cage_min_change: int = 2
     gallery_taps: int = 10

@@ -76,12 +76,12 @@ def _check_columns(df: pd.DataFrame, path, what: str) -> None:
     bad = ~np.isfinite(df[["x_um", "y_um", "z_um"]].to_numpy(float)).all(axis=1)
     if bad.any():
         i = int(np.flatnonzero(bad)[0])
-        raise SequenceError(path, f"row {i} of the {what} (tap {df['tap'].iloc[i]}, particle "
-                            f"{df['particle'].iloc[i]}) has a NaN or infinite position",
+        raise SequenceError(path, f"row {i} of the {what} (tap {int(df['tap'].iloc[i])}, particle "
+                            f"{int(df['particle'].iloc[i])}) has a NaN or infinite position",
                             "drop or fix that row; positions must be finite micrometres")
     if df.duplicated(["tap", "particle"]).any():
-        d = df[df.duplicated(["tap", "particle"], keep=False)].iloc[0]
-        raise SequenceError(path, f"particle {d['particle']} appears twice at tap {d['tap']} in the {what}",
+        d = df.loc[df.duplicated(["tap", "particle"], keep=False), ["tap", "particle"]].iloc[0]
+        raise SequenceError(path, f"particle {int(d['particle'])} appears twice at tap {int(d['tap'])} in the {what}",
                             "each (tap, particle) must be one row; relink the trajectories")
 
 

@@ -110,7 +110,7 @@ def plot_jumps(per_tap: pd.DataFrame, lengths: pd.DataFrame, dirs: pd.DataFrame,
         ax.set_ylabel("jumps per tap")
         fe = summary.get("fraction_early")
         ax.set_title(f"{summary['n_jumps']} jumps; in the first {summary['early_taps']} taps: "
-                     + ("n/a" if fe != fe else f"{100 * fe:.0f}%"), fontsize=8)
+                     + ("n/a" if fe is None or fe != fe else f"{100 * fe:.0f}%"), fontsize=8)
     ax = axes[1]
     ax.bar(0.5 * (lengths["lo_D"] + lengths["hi_D"]), lengths["count"], width=lengths["hi_D"] - lengths["lo_D"],
            color="C1")

@@ -211,8 +211,8 @@ def compute(exp: Experiment, config: AnalysisConfig | None = None, *, taplog=Non
     t["phi_tap_layer"] = voronoi.phi_summary(cells, diameter_um=D, by=("tap", "layer")) if len(cells) else \
         pd.DataFrame(columns=["tap", "layer", "n_cells", "phi", "phi_mean", "phi_std", "phi_err"])
     if cells.empty:
-        notes.append(f"no bead lies {cfg.edge_D} D or more inside the convex hull of the centres: no interior "
-                     "Voronoi cell, no packing fraction")
+        notes.append("no interior Voronoi cell (every cell reaches beyond the convex hull of the centres: too "
+                     "few beads or too thin a volume): no packing fraction and no neighbour-change rate")
     cage, cage_tap = voronoi.neighbour_changes(pos, diameter_um=D, edge_D=cfg.edge_D,
                                                neighbour_cut_D=cfg.neighbour_cut_D,
                                                cage_min_change=cfg.cage_min_change, progress=progress)
@@ -327,7 +327,8 @@ def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list,
         L += [f"- [tap {r.tap}, particle {r.particle}, {r.d_D:.3f} D](gallery/{r.png})" for r in gal.itertuples()]
         L += [""]
     L += ["## Voronoi packing fraction and cage breaks", "",
-          f"Interior cells only (centre at least {cfg.edge_D:g} D inside the convex hull of the centres); "
+          "Interior cells only (bounded, every vertex inside the convex hull of the tap's centres"
+          + (f", bead at least {cfg.edge_D:g} D inside it" if cfg.edge_D else "") + "); "
           f"neighbours: Delaunay edges < {cfg.neighbour_cut_D:g} D; a cage breaks when lost + gained >= "
           f"{cfg.cage_min_change}.", ""]
     if "voronoi.png" in figures:

@@ -2,14 +2,15 @@
 
 Per tap, the Voronoi tessellation of the bead centres (scipy/Qhull) gives each bead a cell;
 the local packing fraction is the bead volume (π D³ / 6, monodisperse) over the cell volume.
-Boundary cells are excluded: beads whose centre is closer than ``edge_D`` to the convex hull of
-the tap's centres (their cells are open or reach into space the images do not show), and cells
-Qhull leaves unbounded.  The packing fraction of a set of cells is their bead volume over their
+Boundary cells are excluded: a cell is interior when it is bounded and all its vertices lie
+inside the convex hull of the tap's centres (a cell reaching beyond it borders space the images do
+not show, where its true neighbours are missing), and its bead is at least ``edge_D`` inside that
+hull (0 by default: the vertex test alone).  The packing fraction of a set of cells is their bead volume over their
 total cell volume (``phi``); ``phi_mean`` is the plain mean of the local values.
 
 Neighbours are the Delaunay edges shorter than ``neighbour_cut_D``.  A bead's cage breaks at
 tap t when it loses plus gains at least ``cage_min_change`` neighbours between images t-1 and t,
-counting only neighbours seen in both images and only beads interior in both.
+counting only neighbours seen in both images and only beads with an interior cell in both.
 """
 
 from __future__ import annotations
@@ -20,38 +21,58 @@ import pandas as pd
 __all__ = ["voronoi_cells", "phi_summary", "neighbour_changes"]
 
 
-def _hull_distance(pts: np.ndarray) -> np.ndarray:
+def _hull(pts: np.ndarray):
     from scipy.spatial import ConvexHull, QhullError
 
     try:
-        eq = ConvexHull(pts).equations        # n·x + c <= 0 inside, n unit
+        return ConvexHull(pts).equations        # n·x + c <= 0 inside, n unit
     except (QhullError, ValueError):
+        return None
+
+
+def _hull_distance(pts: np.ndarray, eq=None) -> np.ndarray:
+    eq = _hull(pts) if eq is None else eq
+    if eq is None:
         return np.zeros(len(pts))
     return np.maximum(-(pts @ eq[:, :3].T + eq[:, 3]).max(axis=1), 0.0)
 
 
-def _cells_one_tap(pts: np.ndarray, interior: np.ndarray) -> np.ndarray:
+def _interior_cells(pts: np.ndarray, edge_um: float):
+    """(interior mask, cell volumes (NaN where not interior), hull distances) of one tap.
+
+    Interior: a bounded Voronoi cell whose vertices all lie inside the convex hull of the centres
+    (1e-6 relative tolerance), of a bead at least ``edge_um`` inside that hull.
+    """
     from scipy.spatial import ConvexHull, QhullError, Voronoi
 
-    vol = np.full(len(pts), np.nan)
-    if len(pts) < 5 or not interior.any():
-        return vol
+    n = len(pts)
+    vol = np.full(n, np.nan)
+    eq = _hull(pts) if n >= 5 else None
+    if eq is None:
+        return np.zeros(n, bool), vol, np.zeros(n)
+    hd = _hull_distance(pts, eq)
     try:
         vor = Voronoi(pts)
     except (QhullError, ValueError):
-        return vol
-    for i in np.flatnonzero(interior):
+        return np.zeros(n, bool), vol, hd
+    tol = 1e-6 * float(np.ptp(pts, axis=0).max())
+    inside = np.zeros(n, bool)
+    for i in np.flatnonzero(hd >= edge_um):
         reg = vor.regions[vor.point_region[i]]
         if not reg or -1 in reg:
             continue
+        v = vor.vertices[reg]
+        if ((v @ eq[:, :3].T + eq[:, 3]) > tol).any():
+            continue
         try:
-            vol[i] = ConvexHull(vor.vertices[reg]).volume
+            vol[i] = ConvexHull(v).volume
         except (QhullError, ValueError):
             continue
-    return vol
+        inside[i] = True
+    return inside, vol, hd
 
 
-def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 1.0, layer_D: float = 1.0,
+def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 0.0, layer_D: float = 1.0,
                   z0_um: float | None = None, progress: bool = False) -> pd.DataFrame:
     """Voronoi cell volume and local packing fraction of every interior bead at every tap.
 
@@ -62,7 +83,7 @@ def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float 
     diameter_um : float
         Bead diameter D, µm.
     edge_D : float
-        Beads closer than this to the convex hull of their tap's centres are excluded, D.
+        Beads closer than this to the convex hull of their tap's centres are excluded too, D.
     layer_D : float
         Layer thickness for the ``layer`` column, D.
     z0_um : float, optional
@@ -84,10 +105,8 @@ def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float 
     groups = positions.groupby("tap", sort=True)
     for tap, g in tqdm(groups, total=groups.ngroups, desc="voronoi", unit="tap", disable=not progress):
         pts = g[["x_um", "y_um", "z_um"]].to_numpy(float)
-        hd = _hull_distance(pts) / diameter_um
-        interior = hd >= edge_D
-        vol = _cells_one_tap(pts, interior)
-        ok = np.isfinite(vol)
+        ok, vol, hd = _interior_cells(pts, edge_D * diameter_um)
+        hd = hd / diameter_um
         if not ok.any():
             continue
         s = g.loc[ok, ["tap", "particle", "x_um", "y_um", "z_um"]].copy()
@@ -148,7 +167,7 @@ def _neighbours(pts: np.ndarray, ids: np.ndarray, cut_um: float) -> dict:
     return nb
 
 
-def neighbour_changes(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 1.0,
+def neighbour_changes(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 0.0,
                       neighbour_cut_D: float = 1.5, cage_min_change: int = 2,
                       progress: bool = False) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Neighbours lost and gained by each interior bead between consecutive images.
@@ -160,7 +179,8 @@ def neighbour_changes(positions: pd.DataFrame, *, diameter_um: float, edge_D: fl
     diameter_um : float
         Bead diameter D, µm.
     edge_D : float
-        Beads closer than this to the convex hull of the centres (at either image) are not compared, D.
+        Only beads with an interior Voronoi cell (see the module notes; ``edge_D`` as in
+        :func:`voronoi_cells`) at both images are compared, D.
     neighbour_cut_D : float
         Longest Delaunay edge that makes two beads neighbours, D.
     cage_min_change : int
@@ -184,7 +204,7 @@ def neighbour_changes(positions: pd.DataFrame, *, diameter_um: float, edge_D: fl
         g = by_tap[int(t)]
         pts = g[["x_um", "y_um", "z_um"]].to_numpy(float)
         ids = g["particle"].to_numpy(np.int64)
-        inside = set(ids[_hull_distance(pts) >= edge_D * diameter_um].tolist())
+        inside = set(ids[_interior_cells(pts, edge_D * diameter_um)[0]].tolist())
         nb = _neighbours(pts, ids, neighbour_cut_D * diameter_um)
         cur = (int(t), nb, inside, set(ids.tolist()), g.set_index("particle"))
         if prev is not None and prev[0] == int(t) - 1:
