@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-__all__ = ["jump_figure", "gallery", "contact_sheet"]
+__all__ = ["jump_figure", "gallery", "contact_sheet", "crop_slice"]
 
 _NEIGHBOUR_D = 1.6
 _HALF_D = 1.6       # half width of the slice crops, D
@@ -66,21 +66,45 @@ def _slice(seq, img, z_um):
     return img[k], oz + k * dz
 
 
-def _draw_slice(ax, seq, img, z_um, centre_xy, beads, jumper, *, R, title, thumb=False):
-    from matplotlib.patches import Circle
+def crop_slice(seq, img, z_um, centre_xy, half_um):
+    """The horizontal slice nearest ``z_um`` cropped to ``centre_xy ± half_um``.
 
+    Parameters
+    ----------
+    seq : acquisition.TapSequence
+        For the voxel size and origin.
+    img : numpy.ndarray
+        One image (Z, Y, X), or a section (Y, X).
+    z_um : float
+        Height, µm (ignored for sections).
+    centre_xy : (float, float)
+        Centre of the crop (x, y), µm.
+    half_um : float
+        Half width of the crop, µm (clipped at the image border).
+
+    Returns
+    -------
+    (numpy.ndarray, tuple, float)
+        The crop (Y, X), its matplotlib extent (x0, x1, y1, y0) µm, and the slice height, µm.
+    """
     sl, zs = _slice(seq, img, z_um)
     _, dy, dx = seq.voxel_um
     _, oy, ox = seq.origin_um
-    half = _HALF_D * 2 * R
     cx, cy = centre_xy
-    i0 = int(np.clip(math.floor((cx - half - ox) / dx), 0, sl.shape[1] - 1))
-    i1 = int(np.clip(math.ceil((cx + half - ox) / dx) + 1, i0 + 1, sl.shape[1]))
-    j0 = int(np.clip(math.floor((cy - half - oy) / dy), 0, sl.shape[0] - 1))
-    j1 = int(np.clip(math.ceil((cy + half - oy) / dy) + 1, j0 + 1, sl.shape[0]))
-    crop = sl[j0:j1, i0:i1].astype(float)
-    lo, hi = np.percentile(crop, [1, 99.5]) if crop.size else (0, 1)
+    i0 = int(np.clip(math.floor((cx - half_um - ox) / dx), 0, sl.shape[1] - 1))
+    i1 = int(np.clip(math.ceil((cx + half_um - ox) / dx) + 1, i0 + 1, sl.shape[1]))
+    j0 = int(np.clip(math.floor((cy - half_um - oy) / dy), 0, sl.shape[0] - 1))
+    j1 = int(np.clip(math.ceil((cy + half_um - oy) / dy) + 1, j0 + 1, sl.shape[0]))
     ext = (ox + (i0 - 0.5) * dx, ox + (i1 - 0.5) * dx, oy + (j1 - 0.5) * dy, oy + (j0 - 0.5) * dy)
+    return sl[j0:j1, i0:i1], ext, zs
+
+
+def _draw_slice(ax, seq, img, z_um, centre_xy, beads, jumper, *, R, title, thumb=False):
+    from matplotlib.patches import Circle
+
+    crop, ext, zs = crop_slice(seq, img, z_um, centre_xy, _HALF_D * 2 * R)
+    crop = crop.astype(float)
+    lo, hi = np.percentile(crop, [1, 99.5]) if crop.size else (0, 1)
     ax.imshow(crop, cmap="gray", vmin=lo, vmax=hi if hi > lo else lo + 1, extent=ext, interpolation="nearest")
 
     def circle(x, y, z, **kw):
@@ -103,6 +127,8 @@ def _draw_slice(ax, seq, img, z_um, centre_xy, beads, jumper, *, R, title, thumb
         ax.set_yticks([])
     else:
         ax.tick_params(labelsize=6)
+        ax.set_xlabel("x (µm)", fontsize=7)
+        ax.set_ylabel("y (µm)", fontsize=7)
 
 
 def _neighbours(positions_tap: pd.DataFrame, particle, xyz, R):

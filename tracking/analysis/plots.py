@@ -59,6 +59,8 @@ def plot_msd(table: pd.DataFrame, fits: pd.DataFrame, path, *, title="") -> Path
             ax.text(np.sqrt(x[0] * x[1]), r.prefactor_um2 * np.sqrt(x[0] * x[1]) ** r.alpha / D2.iloc[0] * 1.4,
                     f"α={r.alpha:.2f}", color="tab:red", fontsize=8)
         ax.set_xlabel("t (taps)")
+        from matplotlib.ticker import ScalarFormatter
+        ax.xaxis.set_major_formatter(ScalarFormatter())
         ax.set_title("raw" if kind == "raw" else "per-layer drift removed", fontsize=9)
         ax.legend(fontsize=8)
     axes[0].set_ylabel("<Δr²(t)> (D²)")
@@ -85,6 +87,9 @@ def plot_vanhove(hist: pd.DataFrame, fits: pd.DataFrame, path, *, diameter_um: f
             ax.semilogy(x[ok], dens[ok], "o", ms=3, color=f"C{k}",
                         label=f"{w} taps {a2.tap_lo}-{a2.tap_hi}: α₂={a2.alpha2:.2f}±{a2.alpha2_err:.2f}")
             ax.semilogy(x, g["gauss"] * diameter_um, "-", color=f"C{k}", lw=1)
+        pos_d = hc["density"][hc["density"] > 0] * diameter_um
+        if len(pos_d):
+            ax.set_ylim(pos_d.min() / 3, pos_d.max() * 3)
         ax.set_xlabel(f"d{comp} (D)")
         ax.set_ylabel("probability density (1/D)")
         ax.legend(fontsize=7)

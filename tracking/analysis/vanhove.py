@@ -156,8 +156,8 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
     win : dict
         Windows from :func:`windows` (name -> inclusive tap range).
     bins : int
-        Bins per histogram (common range per component and window: mean ± 6 standard deviations,
-        clipped to the data).
+        Bins per histogram (per component and window, symmetric about the median, over the central
+        99.8% of the displacements).
     bootstrap, seed
         Sampling error of alpha_2 (:func:`alpha2`).
     diameter_um : float
@@ -191,13 +191,15 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
             row.update(mean_um=m, std_um=s)
             mu = sig = np.nan
             if len(v) >= 5 and s > 0:
-                # the fit uses the core (robust width): the tails are what deviates from a Gaussian
+                # bins over the central 99.8% of the data, symmetric about the median (the tails are what
+                # deviates from a Gaussian); the Gaussian is fitted to the histogram, so the core dominates
                 mad = 1.4826 * np.median(np.abs(v - np.median(v)))
                 width = mad if mad > 0 else s
-                edges = np.linspace(max(v.min(), np.median(v) - 6 * width), min(v.max(), np.median(v) + 6 * width),
-                                    bins + 1)
-                if edges[-1] <= edges[0]:
-                    edges = np.linspace(v.min() - 1e-9, v.max() + 1e-9, bins + 1)
+                med = float(np.median(v))
+                half = float(np.max(np.abs(np.percentile(v, [0.1, 99.9]) - med)))
+                if not half > 0:
+                    half = float(np.max(np.abs(v - med))) or 1e-9
+                edges = np.linspace(med - half, med + half, bins + 1)
                 cnt, _ = np.histogram(v, bins=edges)
                 c = 0.5 * (edges[1:] + edges[:-1])
                 dens = cnt / (len(v) * np.diff(edges))

@@ -1,0 +1,69 @@
+"""The jump gallery on model stacks with one known jump into a hole."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from analysis_helpers import D, table
+
+import acquisition as aq
+from tracking.analysis import gallery as gal
+from tracking.analysis.jumpstats import find_jumps
+from tracking.refine import model_image
+
+VOX = (24.0, 24.0, 24.0)
+SHAPE = (40, 80, 80)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """Four beads (x, y, z µm); bead 3 jumps 0.54 D sideways and down at tap 2, into free space."""
+    base = np.array([[400.0, 400.0, 320.0], [1100.0, 400.0, 320.0], [400.0, 1100.0, 320.0], [760.0, 760.0, 500.0]])
+    traj = [base, base + 0.5, base + 1.0]
+    traj[2] = traj[2].copy()
+    traj[2][3] += [300.0, 80.0, -80.0]
+    xyz = np.stack(traj)
+
+    def images():
+        for c in traj:
+            f = np.clip(1 - model_image(SHAPE, c[:, ::-1], np.full(len(c), D / 2), voxel_um=VOX,
+                                        psf_sigma_um=(24.0, 12.0)), 0, 1)
+            yield (100.0 + 200.0 * f).astype(np.float32)
+
+    path = aq.write_sequence(tmp_path_factory.mktemp("gal") / "seq", images(), taps=range(3), voxel_um=VOX,
+                             diameter_um=D)
+    return aq.open_sequence(path), table(xyz)
+
+
+def test_the_slices_show_the_bead_in_the_hole_it_fell_into(scene):
+    seq, pos = scene
+    cat, _ = find_jumps(pos, diameter_um=D)
+    assert len(cat) == 1
+    j = cat.iloc[0]
+    new = (j.x_um, j.y_um)
+
+    def at(img, z, xy):
+        crop, ext, zs = gal.crop_slice(seq, img, z, new, 1.6 * D)
+        i = int((xy[0] - ext[0]) / VOX[2])
+        k = int((xy[1] - ext[3]) / VOX[1])
+        return crop[k, i], zs
+
+    before, after = seq.tap(1), seq.tap(2)
+    dark_after, zs = at(after, j.z_um, new)
+    bright_before, _ = at(before, j.z_um, new)
+    assert abs(zs - j.z_um) <= VOX[0] / 2
+    assert dark_after < 130 and bright_before > 250        # fluid 300, bead 100: the hole was empty before
+    old_after, _ = at(after, j.z_before_um, (j.x_before_um, j.y_before_um))
+    assert old_after > 250                                 # and the old place is empty after
+
+
+def test_gallery_writes_one_png_per_jump_and_a_contact_sheet(scene, tmp_path):
+    seq, pos = scene
+    cat, _ = find_jumps(pos, diameter_um=D)
+    res = gal.gallery(cat, pos, tmp_path / "g", seq=seq, diameter_um=D, taps_around=2)
+    assert list(res["png"]) == ["jump_t000002_p3.png"] and res.attrs["contact_sheet"] == "contact_sheet.png"
+    big = (tmp_path / "g" / "jump_t000002_p3.png").stat().st_size
+    assert big > 20_000 and (tmp_path / "g" / "contact_sheet.png").stat().st_size > 5_000
+    only = gal.gallery(cat, pos, tmp_path / "t", seq=None, diameter_um=D)
+    assert only.attrs["contact_sheet"] is None
+    assert (tmp_path / "t" / only["png"].iloc[0]).stat().st_size < big      # the trajectory alone
