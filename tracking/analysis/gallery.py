@@ -208,7 +208,10 @@ def jump_figure(j, positions: pd.DataFrame, *, seq=None, images=None, diameter_u
     note = "" if have else " (no images: trajectory only)"
     fig.suptitle(f"jump of particle {int(j.particle)} at tap {t}: {float(j.d_D):.3f} D, dz = {dz:+.3f} D{note}",
                  fontsize=10)
-    fig.tight_layout()
+    if have:   # a fixed layout: tight_layout took half the time of a gallery
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.08, top=0.87, wspace=0.4, hspace=0.5)
+    else:
+        fig.subplots_adjust(left=0.15, right=0.97, bottom=0.12, top=0.85)
     path = Path(path)
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=100, format="png")

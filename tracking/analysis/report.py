@@ -29,6 +29,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -277,7 +278,9 @@ def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list,
          f"- images: `{exp.sequence_path}`" if exp.sequence_path else "- images: none (gallery without slices)",
          f"- accelerometer log: `{taplog}`" if taplog else "- accelerometer log: none",
          f"- bead diameter D = {D:g} µm; layers of {cfg.layer_D:g} D from z = {s['z0_um']:.1f} µm",
-         "- parameters (`analysis.json`):", "", "```json", cfg.to_json(), "```", ""]
+         "- parameters (`analysis.json`):", "", "```json",
+         re.sub(r"\[\s+([^\[\]]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", cfg.to_json()),
+         "```", ""]
     if notes:
         L += ["## What could not be computed", ""] + [f"- {n}" for n in notes] + [""]
     L += ["## Mean squared displacement", "",

@@ -156,8 +156,8 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
     win : dict
         Windows from :func:`windows` (name -> inclusive tap range).
     bins : int
-        Bins per histogram (per component and window, symmetric about the median, over the central
-        99.8% of the displacements).
+        Bins per histogram (per component and window, symmetric about the median, over 1.5 times
+        the central 98% of the displacements; ``n_outside`` counts those beyond).
     bootstrap, seed
         Sampling error of alpha_2 (:func:`alpha2`).
     diameter_um : float
@@ -169,7 +169,8 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
         ``hist``: ``window, component, lo_um, hi_um, centre_um, count, density`` (per µm) and
         ``gauss`` (the fitted Gaussian's density at the bin centre); ``fits``: ``window, tap_lo,
         tap_hi, component, n, n_beads, mean_um, std_um, fit_mu_um, fit_sigma_um, fit_sigma_D,
-        alpha2, alpha2_err``.
+        alpha2, alpha2_err, n_outside`` (alpha_2 uses every displacement, the histogram only those in
+        its range).
     """
     from scipy.optimize import curve_fit
 
@@ -179,7 +180,7 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
         for comp in ("x", "y", "z", "r"):
             a, aerr = alpha2(d, component=comp, bootstrap=bootstrap, seed=seed)
             row = dict(window=name, tap_lo=lo, tap_hi=hi, component=comp, n=len(d),
-                       n_beads=int(d["particle"].nunique()), alpha2=a, alpha2_err=aerr)
+                       n_beads=int(d["particle"].nunique()), alpha2=a, alpha2_err=aerr, n_outside=0)
             if comp == "r":
                 r = d["d_um"].to_numpy(float)
                 row.update(mean_um=float(r.mean()) if len(r) else np.nan, std_um=float(r.std()) if len(r) else np.nan,
@@ -191,24 +192,27 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
             row.update(mean_um=m, std_um=s)
             mu = sig = np.nan
             if len(v) >= 5 and s > 0:
-                # bins over the central 99.8% of the data, symmetric about the median (the tails are what
-                # deviates from a Gaussian); the Gaussian is fitted to the histogram, so the core dominates
+                # bins symmetric about the median over 1.5 times the central 98% of the data: the cage
+                # scale with its tails (what deviates from a Gaussian); the rare jumps beyond are counted
+                # in n_outside and have their own statistics.  The Gaussian is fitted to the histogram.
                 mad = 1.4826 * np.median(np.abs(v - np.median(v)))
                 width = mad if mad > 0 else s
                 med = float(np.median(v))
-                half = float(np.max(np.abs(np.percentile(v, [0.1, 99.9]) - med)))
+                half = 1.5 * float(np.max(np.abs(np.percentile(v, [1, 99]) - med)))
                 if not half > 0:
                     half = float(np.max(np.abs(v - med))) or 1e-9
                 edges = np.linspace(med - half, med + half, bins + 1)
                 cnt, _ = np.histogram(v, bins=edges)
+                row["n_outside"] = int(len(v) - cnt.sum())
                 c = 0.5 * (edges[1:] + edges[:-1])
                 dens = cnt / (len(v) * np.diff(edges))
-                try:
-                    (amp, mu, sig), _ = curve_fit(_gauss, c, dens, p0=(1 / (np.sqrt(2 * np.pi) * width),
-                                                                       float(np.median(v)), width), maxfev=5000)
-                    sig = abs(sig)
+                a0 = 1 / (np.sqrt(2 * np.pi) * width)
+                try:   # bounded: the width within the histogram's range, the centre inside it
+                    (amp, mu, sig), _ = curve_fit(_gauss, c, dens, p0=(a0, med, min(width, half)),
+                                                  bounds=([0, med - half, 1e-6 * half], [np.inf, med + half, 2 * half]),
+                                                  maxfev=5000)
                 except (RuntimeError, ValueError):
-                    amp, mu, sig = 1 / (np.sqrt(2 * np.pi) * width), float(np.median(v)), width
+                    amp, mu, sig = a0, med, width
                 for k in range(bins):
                     hist.append(dict(window=name, component=comp, lo_um=edges[k], hi_um=edges[k + 1], centre_um=c[k],
                                      count=int(cnt[k]), density=dens[k], gauss=_gauss(c[k], amp, mu, sig)))
@@ -216,5 +220,5 @@ def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 
             fits.append(row)
     hcols = ["window", "component", "lo_um", "hi_um", "centre_um", "count", "density", "gauss"]
     fcols = ["window", "tap_lo", "tap_hi", "component", "n", "n_beads", "mean_um", "std_um", "fit_mu_um",
-             "fit_sigma_um", "fit_sigma_D", "alpha2", "alpha2_err"]
+             "fit_sigma_um", "fit_sigma_D", "alpha2", "alpha2_err", "n_outside"]
     return pd.DataFrame(hist, columns=hcols), pd.DataFrame(fits, columns=fcols)
