@@ -166,3 +166,28 @@ def test_view_without_napari_says_how_to_install_it(tmp_path, monkeypatch):
         from tracking.analysis.view import view
         view(tmp_path)
     assert main(["view", str(tmp_path)]) == 2
+
+
+def test_gamma_from_the_sequence_metadata_drives_the_rate_and_voronoi_can_skip_taps(tmp_path):
+    import acquisition as aq
+
+    taps = list(range(6))
+    imgs = [np.zeros((4, 8, 8), np.float32) for _ in taps]
+    seq = aq.write_sequence(tmp_path / "seq", iter(imgs), taps=taps, voxel_um=(24.0, 12.0, 12.0), diameter_um=D,
+                            gamma=[None, 3.0, 0.8, 4.0, 5.0, 1.0])
+    xyz = random_walk(n=300, taps=6, sigma_um=1.0, seed=7, box_um=5000.0)
+    xyz[3:, 5, 2] -= 0.4 * D                        # one jump at tap 3
+    trk = tmp_path / "trk"
+    trk.mkdir()
+    table(xyz).to_parquet(trk / "positions.parquet")
+    (trk / "run.json").write_text(json.dumps({"diameter_um": D, "input": {"path": str(seq)}}))
+    exp = load_experiment(trk)
+    assert list(exp.gamma["tap"]) == [1, 2, 3, 4, 5] and exp.sequence_path == seq
+    res = analyze(trk, config=AnalysisConfig(bootstrap=0, voronoi_every=2, gamma_bins=2), progress=False,
+                  gallery=False)
+    note = res.summary["jump_gamma_note"]
+    assert note["excluded_taps"] == [2, 5] and note["source"] == "sequence metadata"
+    g = res.tables["jump_gamma"]
+    assert g["n_taps"].sum() == 3 and g["n_jumps"].sum() == 1 and g["bead_taps"].sum() == 900
+    assert set(res.tables["voronoi_cells"]["tap"]) <= {0, 2, 4}
+    assert len(res.tables["cage_tap"]) == 5

@@ -48,6 +48,9 @@ class AnalysisConfig:
     edge_D : float
         Besides the cells that reach beyond the convex hull of the tap's centres (always excluded as
         boundary cells), exclude the beads closer than this to that hull, D.
+    voronoi_every : int
+        Tessellate every this many taps (the Voronoi cells of a 4096-bead packing take about 0.3 s
+        per tap); the cage test always compares consecutive taps.
     neighbour_cut_D : float
         Delaunay edges longer than this are not neighbours (cage test).
     cage_min_change : int
@@ -73,6 +76,7 @@ class AnalysisConfig:
     lift_off_gamma: float = 1.0
     gamma_bins: int = 8
     edge_D: float = 0.0
+    voronoi_every: int = 1
     neighbour_cut_D: float = 1.5
     cage_min_change: int = 2
     gallery_taps: int = 10
@@ -90,7 +94,7 @@ class AnalysisConfig:
         positive("diameter_um", allow_none=True)
         for name in ("layer_D", "jump_D", "neighbour_cut_D", "lift_off_gamma"):
             positive(name)
-        for name in ("bins", "gamma_bins", "early_taps"):
+        for name in ("bins", "gamma_bins", "early_taps", "voronoi_every"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ParameterError(f"{name}={v!r} must be an integer >= 1")

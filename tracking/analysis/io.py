@@ -102,18 +102,20 @@ def _read_json(path: Path) -> dict:
 
 
 def _gamma_from_sequence(seq_path: Path) -> pd.DataFrame | None:
-    side = seq_path / "sequence.json" if seq_path.is_dir() else None
-    if side is None or not side.is_file():
+    """``tap, gamma, lift_off`` from the sequence's metadata (any format acquisition reads), or None."""
+    from acquisition import open_sequence
+
+    try:
+        seq = open_sequence(seq_path)
+    except SequenceError:
         return None
-    meta = _read_json(side)
-    g, taps = meta.get("gamma"), meta.get("taps")
-    if not isinstance(g, list) or not g:
+    g = seq.meta.gamma
+    if g is None or not len(g):
         return None
-    if not isinstance(taps, list) or len(taps) != len(g):
-        taps = list(range(len(g)))
-    df = pd.DataFrame({"tap": np.asarray(taps, np.int64), "gamma": pd.to_numeric(pd.Series(g), errors="coerce")})
+    df = pd.DataFrame({"tap": np.asarray(seq.taps, np.int64),
+                       "gamma": pd.to_numeric(pd.Series(list(g), dtype=object), errors="coerce").astype(float)})
     df["lift_off"] = df["gamma"] > 1.0
-    return df
+    return df.dropna().reset_index(drop=True)
 
 
 def load_experiment(path, *, diameter_um: float | None = None, sequence=None) -> Experiment:

@@ -157,7 +157,8 @@ def msd(positions: pd.DataFrame, *, diameter_um: float, origin: str = "start", m
         ``"start"``: from the first image only (the paper); ``"all"``: every time origin
         (``trackpy.emsd``).
     max_lag : int, optional
-        Largest lag, taps (default: the whole sequence).
+        Largest lag, taps (default: the whole sequence from the start; at most 100 over all origins,
+        as ``trackpy.emsd``).
     drift : {"raw", "layer"}
         Raw positions, or with the per-layer drift removed (:func:`remove_layer_drift`).
     layer_D, z0_um
@@ -183,17 +184,32 @@ def msd(positions: pd.DataFrame, *, diameter_um: float, origin: str = "start", m
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     t0 = int(taps[0])
     span = int(taps[-1]) - t0
-    max_lag = span if max_lag is None else min(int(max_lag), span)
-    # dense (tap, particle) arrays: NaN where a bead is absent
+    if max_lag is None:
+        max_lag = span if origin == "start" else min(span, 100)
+    max_lag = min(int(max_lag), span)
     parts, pidx = np.unique(p["particle"].to_numpy(), return_inverse=True)
-    A = np.full((span + 1, len(parts), 3), np.nan)
-    A[p["tap"].to_numpy(np.int64) - t0, pidx] = p[_COLS].to_numpy(float)
+    tt = p["tap"].to_numpy(np.int64) - t0
+    xyz = p[_COLS].to_numpy(float)
     rows = []
+    if origin == "start":
+        # one pass over the rows: memory of one (N, 3) reference, not of the whole (T, N, 3) history
+        ref = np.full((len(parts), 3), np.nan)
+        first = tt == 0
+        ref[pidx[first]] = xyz[first]
+        d = xyz - ref[pidx]
+        ok = np.isfinite(d).all(axis=1) & (tt >= 1) & (tt <= max_lag)
+        lag = tt[ok]
+        sq = d[ok] ** 2
+        n = np.bincount(lag, minlength=max_lag + 1)
+        sums = np.stack([np.bincount(lag, weights=sq[:, k], minlength=max_lag + 1) for k in range(3)], 1)
+        for L in np.flatnonzero(n):
+            m = sums[L] / n[L]
+            rows.append((int(L), m[0], m[1], m[2], m.sum(), m.sum() / diameter_um ** 2, int(n[L]), drift))
+        return pd.DataFrame(rows, columns=cols)
+    A = np.full((span + 1, len(parts), 3), np.nan)     # every origin: the dense history (max_lag <= 100 by default)
+    A[tt, pidx] = xyz
     for lag in range(1, max_lag + 1):
-        if origin == "start":
-            d = A[lag] - A[0]
-        else:
-            d = (A[lag:] - A[:-lag]).reshape(-1, 3)
+        d = (A[lag:] - A[:-lag]).reshape(-1, 3)
         ok = np.isfinite(d).all(axis=1)
         n = int(ok.sum())
         if n == 0:

@@ -202,7 +202,8 @@ def compute(exp: Experiment, config: AnalysisConfig | None = None, *, taplog=Non
                          f"{cfg.lift_off_gamma:g}) are excluded from the jump rate against Gamma: taps "
                          f"{gnote['excluded_taps'][:20]}{' ...' if gnote['n_excluded'] > 20 else ''}")
     # --- Voronoi and cages
-    cells = voronoi.voronoi_cells(pos, diameter_um=D, edge_D=cfg.edge_D, layer_D=cfg.layer_D, z0_um=z0,
+    vpos = pos if cfg.voronoi_every == 1 else pos[(pos["tap"] - int(taps[0])) % cfg.voronoi_every == 0]
+    cells = voronoi.voronoi_cells(vpos, diameter_um=D, edge_D=cfg.edge_D, layer_D=cfg.layer_D, z0_um=z0,
                                   progress=progress)
     t["voronoi_cells"] = cells
     t["phi_tap"] = voronoi.phi_summary(cells, diameter_um=D, by=("tap",)) if len(cells) else pd.DataFrame(
