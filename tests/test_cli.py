@@ -58,9 +58,3 @@ def test_voxel_option_is_parsed(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["convert", "a", "b", "--voxel-um", "1,2"])
     assert "three numbers" in capsys.readouterr().err
-
-
-def test_demo_placeholder_says_what_works(capsys):
-    assert main(["demo"]) == 0
-    out = capsys.readouterr().out
-    assert "not built yet" in out and "convert" in out

@@ -8,7 +8,7 @@ seeds), :mod:`~tracking.height` (height from apparent radius),
 :mod:`~tracking.pipeline` (:func:`track`, resumable, parallel over blocks of taps).
 """
 
-from .config import TrackConfig
+from .config import AccuracyWarning, TrackConfig
 from .pipeline import POSITION_COLUMNS, TrackResult, rerun_jumps, track
 
-__all__ = ["track", "TrackConfig", "TrackResult", "rerun_jumps", "POSITION_COLUMNS"]
+__all__ = ["track", "TrackConfig", "AccuracyWarning", "TrackResult", "rerun_jumps", "POSITION_COLUMNS"]

@@ -9,6 +9,10 @@ from dataclasses import dataclass
 
 from acquisition.errors import ParameterError
 
+
+class AccuracyWarning(UserWarning):
+    """The tracker ran, but the scene limits its accuracy (coarse voxels, wide PSF, noise, saturation)."""
+
 __all__ = ["TrackConfig"]
 
 

@@ -28,7 +28,7 @@ class Levels:
     fluid: np.ndarray
 
 
-def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0) -> Levels:
+def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0, block: int = 1) -> Levels:
     """Dark (bead) and fluid levels per slice from robust percentiles.
 
     The fluid level is each slice's high percentile.  The dark level of real
@@ -43,8 +43,23 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     image : ndarray (Z, Y, X) or (Y, X)
     inside : ndarray of bool (Y, X), optional
         Pixels inside the container (the dark glass outside is left out).
+    dark_pct, fluid_pct : float
+        Percentiles taken as the dark and fluid levels.
+    block : int
+        The percentiles are taken on means of ``block`` x ``block`` pixels, so
+        that voxel noise does not widen them (at SNR 2 single voxels put the
+        2nd and 98th percentiles a whole contrast outside the true levels);
+        blocks partly outside ``inside`` are left out.  1 uses single pixels.
     """
     img = image[None] if image.ndim == 2 else image
+    b = int(max(1, block))
+    if b > 1 and min(img.shape[1:]) >= 4 * b:
+        ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
+        img = img[:, :ny, :nx].reshape(img.shape[0], ny // b, b, nx // b, b).mean(axis=(2, 4), dtype=np.float64)
+        if inside is not None:
+            inside = inside[:ny, :nx].reshape(ny // b, b, nx // b, b).all(axis=(1, 3))
+            if not inside.any():
+                inside = None
     sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
     dark = np.array([np.percentile(sel(sl), dark_pct) for sl in img], np.float64)
     fluid = np.array([np.percentile(sel(sl), fluid_pct) for sl in img], np.float64)
@@ -58,6 +73,11 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     else:
         dark[:] = np.median(dark[good]) if good.any() else np.median(dark)
     return Levels(dark, np.maximum(fluid, dark + 1e-6 * max(1.0, float(np.abs(fluid).max()))))
+
+
+def level_block(radius_um: float, voxel_um) -> int:
+    """Pixel block for :func:`fluid_levels`: up to 4, and at most 0.3 R, so blocks fit inside beads."""
+    return int(max(1, min(4, int(0.3 * radius_um / float(max(voxel_um[-1], voxel_um[-2]))))))
 
 
 def normalise(image, levels: Levels) -> np.ndarray:
@@ -169,7 +189,11 @@ def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_
     two_d = norm.ndim == 2
     vox = np.asarray(voxel_um, float)[-norm.ndim:]
     org = np.asarray(origin_um, float)[-norm.ndim:]
-    dark = norm < 0.5
+    # threshold a lightly smoothed image (sigma 0.1 R): at low SNR single voxels speckle the dark mask
+    # with holes, and the distance transform of a speckled bead never reaches min_fraction R
+    smooth = ndi.gaussian_filter(np.asarray(norm, np.float32), sigma=tuple(0.1 * radius_um / vox), truncate=3.0)
+    dark = smooth < 0.5
+    del smooth
     if inside is not None:
         dark &= inside if two_d else inside[None]
     edt = ndi.distance_transform_edt(dark, sampling=vox)

@@ -16,12 +16,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .config import TrackConfig
-from .detect import Container, find_container, find_floor, fluid_levels, normalise, seed_beads
+from .config import AccuracyWarning, TrackConfig
+from .detect import Container, find_container, find_floor, fluid_levels, level_block, normalise, seed_beads
 from .height import stack_heights
 from .refine import effective_sigmas, model_image, refine_stack
 
-__all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "BEAD_COLUMNS"]
+__all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "accuracy_warnings", "BEAD_COLUMNS"]
 
 #: Columns of the per-tap bead table (lengths in micrometres, image frame).
 BEAD_COLUMNS = ["z_um", "y_um", "x_um", "r_um", "sigma_z_um", "sigma_y_um", "sigma_x_um", "sigma_r_um",
@@ -164,6 +164,55 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     return float(sz), float(sxy)
 
 
+#: Limits beyond which :func:`accuracy_warnings` warns (from the stress sweep, ``tapjump bench stress``).
+MIN_PX_PER_D = 20.0          # 12 px per D: 0.004 D errors; 25 px: 0.0007 D
+MAX_PSF_XY_D = 0.05          # sigma_xy 0.02 D: 0.0002 D errors; 0.1 D: 0.005 D
+MAX_SIGMA_D = 0.001          # the design target for centre errors
+MAX_SATURATED = 1e-3         # fraction of voxels at the top of the range
+
+
+def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=None) -> list[str]:
+    """Warn (:class:`~tracking.config.AccuracyWarning`) where the scene limits the centre accuracy.
+
+    Checks the bead size in voxels, the PSF width, the beads' own reported
+    uncertainties and saturated voxels (many voxels sharing the top value,
+    in a noisy image: ``noise`` = (v0, v1) of :func:`tracking.refine.image_noise`;
+    a noiseless model image is flat at its top by construction); each warning
+    says what it costs and what to change.  Returns the messages.
+    """
+    import warnings
+
+    D = 2.0 * radius_um
+    msgs = []
+    px = D / float(max(voxel_um[1], voxel_um[2]))
+    if px < MIN_PX_PER_D:
+        msgs.append(f"beads span {px:.0f} px (D / lateral voxel): centre errors grow beyond 0.001 D below about "
+                    f"{MIN_PX_PER_D:.0f} px per D; image with smaller voxels")
+    if psf_sigma_um is not None and psf_sigma_um[1] > MAX_PSF_XY_D * D:
+        msgs.append(f"the PSF is wide (sigma_xy = {psf_sigma_um[1] / D:.3f} D, sigma_z = {psf_sigma_um[0] / D:.3f} D): "
+                    f"bead edges blur into their neighbours and centre errors grow beyond 0.001 D above about "
+                    f"{MAX_PSF_XY_D} D; check the focus and the objective's NA")
+    if len(beads):
+        s = np.sqrt(beads[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].to_numpy(float) ** 2).max(axis=1)
+        med = float(np.nanmedian(s)) if np.isfinite(s).any() else math.nan
+        if med > MAX_SIGMA_D * D:
+            msgs.append(f"the median centre uncertainty is {med / D:.4f} D (target 0.001 D): the image is "
+                        "noise-limited; average more frames or raise the laser power")
+    img = np.asarray(image)
+    if img.size:
+        level = img.max()
+        span = float(level) - float(img.min())
+        noisy = noise is None or math.sqrt(max(noise[0], 0.0) + max(noise[1], 0.0) * span) > 1e-4 * span
+    if img.size and noisy:
+        frac = float(np.count_nonzero(img == level)) / img.size
+        if frac > MAX_SATURATED and img.min() != level:
+            msgs.append(f"{100 * frac:.1f} % of the voxels share the top value {float(level):g} (saturated): the fit "
+                        "ignores the clipping, so the reported uncertainties are too small; lower the gain")
+    for m in msgs:
+        warnings.warn(m, AccuracyWarning, stacklevel=3)
+    return msgs
+
+
 def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig, prev: pd.DataFrame | None = None,
                  scene: SceneInfo | None = None) -> TapResult:
     """Find and refine every bead of one (Z, Y, X) stack.
@@ -206,7 +255,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
     inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
               if scene.container is not None else None)
-    lv = fluid_levels(img, inside=inside)
+    lv = fluid_levels(img, inside=inside, block=level_block(radius_um, voxel_um))
     norm = normalise(img, lv)
     if scene.noise is None:
         from .refine import image_noise
@@ -237,6 +286,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         lap("refine")
+        accuracy_warnings(img, df, radius_um=radius_um, voxel_um=voxel_um, psf_sigma_um=psf, noise=scene.noise)
         return TapResult(df, "cold", n_refit=len(seeds), scene=scene, timings=timings)
 
     # ---- warm start: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained

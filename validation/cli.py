@@ -61,8 +61,18 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
+    import warnings
+
     from acquisition.errors import TapjumpError
 
+    plain = warnings.formatwarning
+
+    def _format(message, category, filename, lineno, line=None):
+        if category.__name__ == "AccuracyWarning":   # the tracker's scene warnings: one readable line each
+            return f"tapjump {args.command}: warning: {message}\n"
+        return plain(message, category, filename, lineno, line)
+
+    warnings.formatwarning = _format
     try:
         rc = args.func(args)
     except TapjumpError as exc:
@@ -71,6 +81,8 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"tapjump {args.command}: interrupted; finished work is kept.", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = plain
     return int(rc or 0)
 
 

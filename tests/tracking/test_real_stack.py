@@ -6,16 +6,21 @@ import json
 
 import numpy as np
 import pandas as pd
+import pytest
 
+from tracking import AccuracyWarning
 from validation.cli import main
 
 
 def test_peri_stack_tracks_and_draws(peri_stack, tmp_path, capsys):
     # the data's README: voxel about 1 x 1 x 1, sphere diameter about 10 voxels
     out = tmp_path / "out"
-    rc = main(["track", str(peri_stack), "--out", str(out), "--voxel-um", "1,1,1", "--diameter-um", "10", "-q",
-               "--plot"])
+    with pytest.warns(AccuracyWarning) as caught:   # 10 px per D and a 0.2 D PSF: coarse and blurred, and said so
+        rc = main(["track", str(peri_stack), "--out", str(out), "--voxel-um", "1,1,1", "--diameter-um", "10", "-q",
+                   "--plot"])
     assert rc == 0
+    said = " ".join(str(w.message) for w in caught)
+    assert "beads span 10 px" in said and "the PSF is wide" in said
     text = capsys.readouterr().out
     assert "only one tap" in text
     pos = pd.read_parquet(out / "positions.parquet")

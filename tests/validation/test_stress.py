@@ -24,9 +24,6 @@ GRACEFUL = ("ok", "warned", "refused")
 
 #: Weaknesses found by the sweep (reported to the owners of tracking/ and simulation/).
 KNOWN_WEAK = {
-    "SNR 2": "the tracker finds no bead at SNR 2 (CRB 0.001 D) and says nothing",
-    "PSF sigma_xy 0.1 D": "centre RMSE ~0.005 D, ~12x the CRB, with no warning",
-    "bead 8 px": "centre RMSE ~0.026 D at 8 px per D (CRB 0.008 D), no warning that the voxels are too coarse",
     "N 64 in the smallest accepted box (6.4 R)": "initial_packing returns overlapping spheres; do_tap raises RuntimeError",
     "2000 taps at N 64 (box 7 R, ~4 layers)": "taps hit the sweep cap with no warning (only phi.csv's capped column)",
 }
@@ -73,11 +70,14 @@ def test_accurate_cases_reach_the_design_target_near_the_bound(name):
     assert 0.5 < row["rmse_over_crb"] < 2.5
 
 
-def test_lost_accuracy_is_measured_against_the_bound():
-    """SNR 2 loses every bead; 8 px beads keep them all but miss the target by 25x (3x the CRB)."""
-    snr2, px8 = _row("SNR 2"), _row("bead 8 px")
-    assert snr2["recall"] == 0.0 and snr2["n_found"] == 0 and "recall 0.00" in snr2["failure"]
+def test_lost_accuracy_is_measured_against_the_bound_and_warned():
+    """SNR 2 keeps every bead at the bound; 8 px beads keep them all but miss the target by 25x (3x the CRB)
+    and the tracker says so (AccuracyWarning: coarse voxels); a 0.1 D PSF is warned about too."""
+    snr2, px8, psf = _row("SNR 2"), _row("bead 8 px"), _row("PSF sigma_xy 0.1 D")
+    assert snr2["status"] == "ok" and snr2["recall"] == 1.0 and snr2["rmse_over_crb"] < 1.5
     assert px8["recall"] == 1.0 and px8["rmse_D"] > 0.01 and px8["rmse_over_crb"] > 1.0
+    assert px8["status"] == "warned" and "px (D / lateral voxel)" in px8["warnings"]
+    assert psf["status"] == "warned" and "the PSF is wide" in psf["warnings"]
     assert snr2["crb_um"] > 5 * _row("SNR 10")["crb_um"]
 
 
