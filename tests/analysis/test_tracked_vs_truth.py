@@ -200,3 +200,32 @@ def test_cli_analyze_on_the_truth_with_gamma_from_a_taplog(tracked, tmp_path, ca
     assert g["n_taps"].sum() == 6 and g["gamma_mean"].min() > 1
     side = json.loads((tmp_path / "an" / "analysis.json").read_text())
     assert side["input"]["kind"] == "truth" and side["summary"]["jump_gamma_note"]["excluded_taps"] == [3, 6]
+
+
+def test_msd_exponent_jump_lengths_directions_and_rate_against_gamma_match_truth(pair):
+    _, _, found, truth = pair
+    fa = msd.fit_exponent(msd.msd(found, diameter_um=D, drift="layer"), [(1, 8)]).iloc[0]
+    fb = msd.fit_exponent(msd.msd(truth, diameter_um=D, drift="layer"), [(1, 8)]).iloc[0]
+    assert abs(fa["alpha"] - fb["alpha"]) < 0.02 < fb["alpha_err"]        # far inside the fit's own error
+    ja, _ = jumpstats.find_jumps(found, diameter_um=D)
+    jb, _ = jumpstats.find_jumps(truth, diameter_um=D)
+    m = ja.merge(jb, on=["tap", "particle"], suffixes=("_trk", "_true"))
+    assert len(m) == len(jb)
+    vis = truth.set_index(["tap", "particle"])["visible"].reindex(pd.MultiIndex.from_frame(m[["tap", "particle"]]))
+    whole = vis.to_numpy() >= 0.99
+    assert whole.sum() >= 2
+    # lengths to 3 µm for beads wholly inside the volume; a bead cut by the border (0.6 visible) to 0.05 D
+    np.testing.assert_allclose(m["d_D_trk"][whole], m["d_D_true"][whole], atol=0.005)
+    np.testing.assert_allclose(m["d_D_trk"], m["d_D_true"], atol=0.05)
+    np.testing.assert_array_equal(m["downward_trk"], m["downward_true"])
+    la, da = jumpstats.length_direction(ja)
+    lb, db = jumpstats.length_direction(jb)
+    np.testing.assert_array_equal(da["count"], db["count"])
+    # a made-up Gamma per tap, taps 4 and 7 under lift-off: same rates within their Poisson errors
+    gamma = pd.DataFrame({"tap": np.arange(1, 9), "gamma": [3.0, 3.5, 4.0, 0.8, 4.5, 5.0, 0.9, 6.0]})
+    ra, na = jumpstats.rate_vs_gamma(jumpstats.per_tap(ja, vanhove.displacements(found, diameter_um=D)), gamma,
+                                     bins=2)
+    rb, nb = jumpstats.rate_vs_gamma(jumpstats.per_tap(jb, vanhove.displacements(truth, diameter_um=D)), gamma,
+                                     bins=2)
+    assert na["excluded_taps"] == nb["excluded_taps"] == [4, 7]
+    assert (np.abs(ra["rate"] - rb["rate"]) <= np.hypot(ra["rate_err"], rb["rate_err"])).all()
