@@ -152,6 +152,11 @@ class SimConfig:
             raise ParameterError(f"noise = {self.noise}: must be in [0, 2]; give e.g. --noise 0")
         if not (math.isfinite(self.box) and self.box > 0):
             raise ParameterError(f"box = {self.box}: the box side must be a positive number of R")
+        if self.box < MIN_BOX_R:
+            raise ParameterError(
+                f"box = {self.box} R is too small: below {MIN_BOX_R:g} R (4 D) the floor is so narrow that "
+                "arches span the periodic box and the redeposition can overlap spheres (seen at 6.4-7.3 R); "
+                f"give --box {MIN_BOX_R:g} or more")
         if cell_columns(self) < 3:
             raise ParameterError(
                 f"box = {self.box} R is too small: the periodic cell list needs a side of at least "
@@ -188,6 +193,15 @@ class SimConfig:
         if "jump_thresholds_D" in kw:
             kw["jump_thresholds_D"] = tuple(kw["jump_thresholds_D"])
         return cls(**kw)
+
+
+class SimulationWarning(UserWarning):
+    """A run finished, but some taps did not settle (sweep cap) or a parameter limits the model."""
+
+
+#: Smallest floor side (R) accepted: at 6.4-7.3 R, 64 spheres settled from a gas overlapped by up to 0.5 R
+#: in 1-2 of 3-8 seeds (box-spanning arches); 7.6 R and up were clean in 8 of 8 (``tapjump bench stress``).
+MIN_BOX_R = 8.0
 
 
 def _min_cell(cfg: SimConfig) -> float:
@@ -307,6 +321,12 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
     sweeps, capped, n_inh, n_undone = K.settle(
         state.pos, state.img, L, nc, cfg.step, cfg.noise, np.uint64(cfg.seed), tap,
         cfg.max_sweeps, mobile, frozen, pre, dstar, False, cfg.skin)
+    if capped:
+        import warnings
+
+        warnings.warn("a tap stopped at the sweep cap with spheres still moving: its packing is not fully "
+                      "settled (phi.csv, column capped, counts them); raise max_sweeps (--max-sweeps)",
+                      SimulationWarning, stacklevel=2)
     state.tap = tap
     post = state.unwrapped(L)
     disp = post - pre

@@ -397,8 +397,8 @@ def _case_empty(config, kind):
 
 
 # ---------------------------------------------------------------------------- simulator
-#: Smallest periodic box the simulator's cell list accepts (3 cells of 2 + 5 s R), R.
-SIM_MIN_BOX = 6.4
+#: Smallest periodic box the simulator accepts (simulation.tap.MIN_BOX_R; below it settling overlapped spheres), R.
+SIM_MIN_BOX = 8.0
 
 
 def _sim_box(n):
@@ -501,11 +501,11 @@ def cases(config: StressConfig) -> list[Case]:
     for n in (1, 2, 16, 256, 4096, 16384):
         add(Case("sim N", f"N {n}", "N", n, _sim_case, quick=n in (1, 2, 16),
                  kwargs={"n": n, "eps": 0.05, "taps": 5 if n > 4096 else (10 if q or n > 256 else 50)}))
-    add(Case("sim N", "N 64 in the smallest accepted box (6.4 R)", "N", 64, _sim_case,
+    add(Case("sim N", "N 64 in the smallest accepted box (8 R)", "N", 64, _sim_case,
              kwargs={"n": 64, "eps": 0.05, "taps": 5, "box": SIM_MIN_BOX, "seed": 1}))
     long_taps = 2000 if q else int(config.long_run_taps)
-    add(Case("sim long", f"{long_taps} taps at N 64 (box 7 R, ~4 layers)", "taps", long_taps, _sim_case,
-             kwargs={"n": 64, "eps": 0.05, "taps": long_taps, "box": 7.0, "progress": True}))
+    add(Case("sim long", f"{long_taps} taps at N 64 (box 8 R, ~3 layers)", "taps", long_taps, _sim_case,
+             kwargs={"n": 64, "eps": 0.05, "taps": long_taps, "box": 8.0, "progress": True}))
     if q:
         out = [c for c in out if c.quick]
     if config.only:   # an exact case name, else every case whose name or group contains the text

@@ -174,6 +174,7 @@ def test_inhibited_taps_never_accept_a_displacement_beyond_threshold():
 @pytest.mark.parametrize("kw, match", [
     ({"n": 0}, "n = 0"), ({"n": -5}, "n = -5"), ({"eps": -0.1}, "eps = -0.1"),
     ({"box": 4.0}, "too small"), ({"box": 8.0, "n": 200000}, "too small for n"),
+    ({"box": 7.3}, "arches span the periodic box"),
     ({"step": 0.0}, "step"), ({"eps": float("nan")}, "eps"),
 ])
 def test_bad_parameters_fail_before_work(kw, match):
@@ -201,3 +202,13 @@ def test_old_run_configs_without_skin_resume_on_cell_lists():
     d = SimConfig().to_dict()
     d.pop("skin")
     assert SimConfig.from_dict(d).skin == 0.0
+
+
+def test_a_tap_stopped_at_the_sweep_cap_warns_and_is_counted():
+    from simulation.tap import SimulationWarning, do_tap, initial_packing
+
+    cfg = SimConfig(n=64, box=8.0, eps=0.05, seed=1, max_sweeps=3)
+    state, _ = initial_packing(cfg)
+    with pytest.warns(SimulationWarning, match="sweep cap"):
+        res = do_tap(cfg, state)
+    assert res.row["capped"] and res.row["sweeps"] == 3

@@ -23,11 +23,8 @@ QUICK = {c.name: c for c in cases(CFG)}
 GRACEFUL = ("ok", "warned", "refused")
 
 #: Weaknesses found by the sweep (reported to the owners of tracking/ and simulation/).
-KNOWN_WEAK = {
-    "N 64 in the smallest accepted box (6.4 R)": "initial_packing returns overlapping spheres; do_tap raises RuntimeError",
-    "2000 taps at N 64 (box 7 R, ~4 layers)": "taps hit the sweep cap with no warning (only phi.csv's capped column)",
-}
-NO_CRASH_EXCEPT = {"N 64 in the smallest accepted box (6.4 R)"}
+KNOWN_WEAK: dict = {}
+NO_CRASH_EXCEPT: set = set()
 
 
 @functools.lru_cache(maxsize=None)
@@ -41,7 +38,7 @@ def test_the_quick_sweep_covers_every_axis_of_the_issue():
                       "sim eps", "sim N", "sim long"}
     full = {c.name for c in cases(StressConfig())}
     assert {"SNR 2", "PSF sigma_xy 0.3 D", "voxel dz/dx 4", "bead 8 px", "bead 100 px", "input uint8", "input uint16",
-            "input float32", "eps 0", "eps 0.5", "N 1", "N 16384", "100000 taps at N 64 (box 7 R, ~4 layers)"} <= full
+            "input float32", "eps 0", "eps 0.5", "N 1", "N 16384", "100000 taps at N 64 (box 8 R, ~3 layers)"} <= full
 
 
 @pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_WEAK[n]))
