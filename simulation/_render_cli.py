@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from acquisition._cli import parse_voxel
+
 __all__ = ["register", "add_arguments", "run"]
 
 
@@ -24,7 +26,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--around-jumps", type=int, metavar="K",
                    help="place the container and pick the taps so that at least K recorded jumps are imaged")
     p.add_argument("--diameter-um", type=float, help="bead diameter D in um (default the preset's, 600)")
-    p.add_argument("--voxel-um", type=float, nargs=3, metavar=("DZ", "DY", "DX"), help="voxel size in um")
+    p.add_argument("--voxel-um", type=parse_voxel, metavar="DZ,DY,DX",
+                   help="voxel size in um, written as for tapjump track and convert (e.g. 24,12,12)")
     p.add_argument("--x-um", type=float, nargs=2, metavar=("LO", "HI"), help="window x range in um")
     p.add_argument("--y-um", type=float, nargs=2, metavar=("LO", "HI"), help="window y range in um")
     p.add_argument("--z-um", type=float, nargs=2, metavar=("LO", "HI"), help="window z range in um")

@@ -58,3 +58,13 @@ def test_voxel_option_is_parsed(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["convert", "a", "b", "--voxel-um", "1,2"])
     assert "three numbers" in capsys.readouterr().err
+
+
+def test_render_takes_the_voxel_size_as_track_and_convert_do(capsys):
+    with pytest.raises(SystemExit):
+        main(["render", "run", "--out", "seq", "--voxel-um", "24", "12", "12"])
+    assert "--voxel-um" in capsys.readouterr().err
+    from validation.cli import build_parser
+
+    args = build_parser().parse_args(["render", "run", "--out", "seq", "--voxel-um", "24,12,12"])
+    assert tuple(args.voxel_um) == (24.0, 12.0, 12.0)
