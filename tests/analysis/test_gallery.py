@@ -67,3 +67,26 @@ def test_gallery_writes_one_png_per_jump_and_a_contact_sheet(scene, tmp_path):
     only = gal.gallery(cat, pos, tmp_path / "t", seq=None, diameter_um=D)
     assert only.attrs["contact_sheet"] is None
     assert (tmp_path / "t" / only["png"].iloc[0]).stat().st_size < big      # the trajectory alone
+
+
+def test_single_section_sequences_get_one_row_of_slices(tmp_path):
+    imgs = [np.full((60, 60), 300, np.float32) for _ in range(3)]
+    for k, img in enumerate(imgs):                       # the bead's disc, moved at tap 2
+        yy, xx = np.mgrid[0:60, 0:60] * 24.0
+        cx = 500.0 + (200.0 if k == 2 else 0.0)
+        img[(xx - cx) ** 2 + (yy - 500.0) ** 2 < 250.0 ** 2] = 100
+    seq = aq.open_sequence(aq.write_sequence(tmp_path / "sec", iter(imgs), taps=range(3),
+                                             voxel_um=(float("nan"), 24.0, 24.0), origin_um=(300.0, 0.0, 0.0),
+                                             diameter_um=D))
+    assert seq.is_section
+    xyz = np.array([[[500.0, 500.0, 300.0], [1100.0, 1100.0, 400.0]]] * 3)
+    xyz[2, 0] += [200.0, 0.0, -100.0]
+    pos = table(xyz)
+    cat, _ = find_jumps(pos, diameter_um=D)
+    crop, ext, zs = gal.crop_slice(seq, seq.tap(2), 123.0, (700.0, 500.0), 1.6 * D)
+    assert zs == 300.0 and crop[int((500 - ext[3]) / 24), int((700 - ext[0]) / 24)] == 100
+    res = gal.gallery(cat, pos, tmp_path / "g", seq=seq, diameter_um=D)
+    png = tmp_path / "g" / res["png"].iloc[0]
+    import matplotlib.image as mpimg
+    h, w = mpimg.imread(png).shape[:2]
+    assert w > 2.5 * h                                    # one row of slices beside the trajectory

@@ -3,7 +3,8 @@
 One PNG per catalogued jump (the paper's figs. 1 and 3 side by side):
 
 * left, two by two: horizontal slices at the bead's height before the jump (top) and after it
-  (bottom), in the image before the tap (left) and after it (right); the jumping bead's section
+  (bottom), in the image before the tap (left) and after it (right) (for single-section sequences,
+  one row: the section before and after); the jumping bead's section
   circle in red (solid where it is in that image, dashed where it was or will be), its neighbours'
   (beads within 1.6 D) in cyan, an arrow from the old to the new centre;
 * right: its x, y, z relative to the position before the jump, in D, over ``gallery_taps`` taps on
@@ -189,17 +190,19 @@ def jump_figure(j, positions: pd.DataFrame, *, seq=None, images=None, diameter_u
     img0, img1 = images.get(t - 1), images.get(t)
     have = img0 is not None and img1 is not None
     if have:
-        fig = plt.figure(figsize=(10.5, 6.2))
-        gs = fig.add_gridspec(2, 3, width_ratios=(1, 1, 1.25))
+        section = img0.ndim == 2          # one horizontal section per tap: one row
+        heights = (("", before[2]),) if section else (("before", before[2]), ("after", after[2]))
+        fig = plt.figure(figsize=(10.5, 3.6 if section else 6.2))
+        gs = fig.add_gridspec(len(heights), 3, width_ratios=(1, 1, 1.25))
         pt = {tt: positions[positions["tap"] == tt] for tt in (t - 1, t)}
         centre = 0.5 * (before[:2] + after[:2])
-        for r, (zname, z) in enumerate((("before", before[2]), ("after", after[2]))):
+        for r, (zname, z) in enumerate(heights):
             for c, (tt, img, present) in enumerate(((t - 1, img0, "before"), (t, img1, "after"))):
                 ax = fig.add_subplot(gs[r, c])
                 nb = _neighbours(pt[tt], j.particle, before if present == "before" else after, R)
                 _draw_slice(ax, seq, img, z, centre, nb, (before, after, present), R=R,
-                            title=f"image {tt} ({'before' if present == 'before' else 'after'} tap {t}), "
-                                  f"at height {zname}")
+                            title=f"image {tt} ({'before' if present == 'before' else 'after'} tap {t})"
+                                  + ("" if section else f", at height {zname}"))
         tax = fig.add_subplot(gs[:, 2])
     else:
         fig, tax = plt.subplots(figsize=(5.5, 4.2))
@@ -209,7 +212,8 @@ def jump_figure(j, positions: pd.DataFrame, *, seq=None, images=None, diameter_u
     fig.suptitle(f"jump of particle {int(j.particle)} at tap {t}: {float(j.d_D):.3f} D, dz = {dz:+.3f} D{note}",
                  fontsize=10)
     if have:   # a fixed layout: tight_layout took half the time of a gallery
-        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.08, top=0.87, wspace=0.4, hspace=0.5)
+        fig.subplots_adjust(left=0.07, right=0.98, bottom=0.16 if section else 0.08, top=0.8 if section else 0.87,
+                            wspace=0.4, hspace=0.5)
     else:
         fig.subplots_adjust(left=0.15, right=0.97, bottom=0.12, top=0.85)
     path = Path(path)

@@ -20,7 +20,18 @@ def _plt():
 
 
 def save(fig, path) -> Path:
-    """Save ``fig`` as PNG at ``path`` atomically and close it."""
+    """Save a figure as PNG, atomically, and close it.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+    path : path-like
+        The PNG to write (built under a temporary name, renamed when complete).
+
+    Returns
+    -------
+    pathlib.Path
+    """
     from acquisition._atomic import atomic_path
 
     plt = _plt()
@@ -39,7 +50,23 @@ def _empty(ax, text):
 
 
 def plot_msd(table: pd.DataFrame, fits: pd.DataFrame, path, *, title="") -> Path:
-    """MSD per axis and total (D²) against lag (taps), log-log, raw and drift-removed, with fitted exponents."""
+    """MSD per axis and total (D²) against lag (taps), log-log, raw and drift-removed, with fitted exponents.
+
+    Parameters
+    ----------
+    table : pandas.DataFrame
+        :func:`tracking.analysis.msd.msd` outputs of both ``drift`` kinds, concatenated.
+    fits : pandas.DataFrame
+        :func:`tracking.analysis.msd.fit_exponent` outputs with a ``drift`` column.
+    path : path-like
+        PNG to write.
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.2), sharey=True)
     for ax, kind in zip(axes, ("raw", "layer")):
@@ -70,7 +97,25 @@ def plot_msd(table: pd.DataFrame, fits: pd.DataFrame, path, *, title="") -> Path
 
 def plot_vanhove(hist: pd.DataFrame, fits: pd.DataFrame, path, *, diameter_um: float, drift: str = "layer",
                  title="") -> Path:
-    """Histograms of dx, dy, dz (D) per window with their Gaussian fits (paper fig. 2), log density."""
+    """Histograms of dx, dy, dz (D) per window with their Gaussian fits (paper fig. 2), log density.
+
+    Parameters
+    ----------
+    hist, fits : pandas.DataFrame
+        :func:`tracking.analysis.vanhove.van_hove` outputs with a ``drift`` column.
+    path : path-like
+        PNG to write.
+    diameter_um : float
+        Bead diameter D, µm.
+    drift : {"raw", "layer"}
+        Which displacements to draw.
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.8))
     h, f = hist[hist["drift"] == drift], fits[fits["drift"] == drift]
@@ -100,7 +145,27 @@ def plot_vanhove(hist: pd.DataFrame, fits: pd.DataFrame, path, *, diameter_um: f
 
 def plot_jumps(per_tap: pd.DataFrame, lengths: pd.DataFrame, dirs: pd.DataFrame, gamma_table, gamma_note, path, *,
                summary: dict, title="") -> Path:
-    """Jumps per tap and cumulative, length and direction histograms, rate against Gamma."""
+    """Jumps per tap and cumulative, length and direction histograms, rate against Gamma.
+
+    Parameters
+    ----------
+    per_tap, lengths, dirs : pandas.DataFrame
+        :func:`tracking.analysis.jumpstats.per_tap` and :func:`~tracking.analysis.jumpstats.length_direction`.
+    gamma_table : pandas.DataFrame or None
+        :func:`tracking.analysis.jumpstats.rate_vs_gamma` table (None: no Gamma known).
+    gamma_note : dict or None
+        Its note (taps excluded under lift-off).
+    path : path-like
+        PNG to write.
+    summary : dict
+        :func:`tracking.analysis.jumpstats.summary`.
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     plt = _plt()
     fig, axes = plt.subplots(1, 4, figsize=(15, 3.6))
     ax = axes[0]
@@ -141,7 +206,29 @@ def plot_jumps(per_tap: pd.DataFrame, lengths: pd.DataFrame, dirs: pd.DataFrame,
 
 def plot_voronoi(per_tap: pd.DataFrame, per_layer: pd.DataFrame, cage: pd.DataFrame, path, *, diameter_um: float,
                  z0_um: float, layer_D: float, title="") -> Path:
-    """Voronoi packing fraction against tap and against height, and the cage-break rate per tap."""
+    """Voronoi packing fraction against tap and against height, and the cage-break rate per tap.
+
+    Parameters
+    ----------
+    per_tap, per_layer : pandas.DataFrame
+        :func:`tracking.analysis.voronoi.phi_summary` by tap and by layer.
+    cage : pandas.DataFrame
+        Per-tap table of :func:`tracking.analysis.voronoi.neighbour_changes`.
+    path : path-like
+        PNG to write.
+    diameter_um : float
+        Bead diameter D, µm.
+    z0_um : float
+        Bottom of layer 0, µm.
+    layer_D : float
+        Layer thickness, D.
+    title : str
+        Figure title.
+
+    Returns
+    -------
+    pathlib.Path
+    """
     plt = _plt()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     ax = axes[0]
