@@ -23,6 +23,9 @@ from tracking.analysis import jumpstats, msd, vanhove, voronoi
 D = 600.0
 VOX = (48.0, 24.0, 24.0)
 
+# simulating, rendering and tracking the sequence takes about 30 s on a quiet 2-core machine (the module ~45 s)
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def tracked(tmp_path_factory):
