@@ -32,6 +32,10 @@ def test_real_one_tap_stack_is_analysed_and_says_what_needs_more_taps(peri_stack
     out = trk / "analysis"
     side = json.loads((out / "analysis.json").read_text())
     assert side["summary"]["n_images"] == 1 and side["summary"]["jumps"]["n_jumps"] == 0
+    import hashlib
+    assert side["input"]["hashes"]["positions.parquet"] == \
+        "sha256:" + hashlib.sha256((trk / "positions.parquet").read_bytes()).hexdigest()
+    assert set(side["input"]["hashes"]) == {"positions.parquet", "jumps.parquet", "run.json"}
     assert any("only one image" in n for n in side["notes"])
     # what one tap allows is tried: the Voronoi packing fraction of the interior cells; this stack holds
     # about 36 beads in a volume a few D thick, where every cell reaches the hull, and the report says so

@@ -49,6 +49,8 @@ class Experiment:
         The source's ``run.json`` (or ``sequence.json``).
     z_floor_um : float or None
         Height of the container floor, µm, where known.
+    files : list of pathlib.Path
+        The files read (their hashes go into ``analysis.json``).
     """
 
     positions: pd.DataFrame
@@ -60,6 +62,7 @@ class Experiment:
     gamma: pd.DataFrame | None = None
     meta: dict = field(default_factory=dict)
     z_floor_um: float | None = None
+    files: list = field(default_factory=list)
 
     @property
     def taps(self) -> np.ndarray:
@@ -198,8 +201,14 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
     pos["tap"] = pos["tap"].astype(np.int64)
     pos["particle"] = pos["particle"].astype(np.int64)
     gamma = _gamma_from_sequence(seq_path) if seq_path is not None else None
+    if path.is_file():
+        files = [path]
+    else:
+        names = {"tracked": ("positions.parquet", "jumps.parquet", "run.json"), "truth": ("truth.parquet",
+                 "sequence.json"), "simulation": ("run.json", "jumps.parquet")}[kind]
+        files = [path / n for n in names if (path / n).is_file()]
     return Experiment(pos, catalogue, D, kind, path, seq_path, gamma, meta,
-                      None if z_floor is None else float(z_floor))
+                      None if z_floor is None else float(z_floor), files)
 
 
 def trajectories(positions: pd.DataFrame) -> pd.DataFrame:

@@ -81,6 +81,19 @@ def _software():
         return "0+unknown"
 
 
+def _hashes(paths) -> dict:
+    import hashlib
+
+    out = {}
+    for p in paths:
+        h = hashlib.sha256()
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        out[Path(p).name] = "sha256:" + h.hexdigest()
+    return out
+
+
 def _gamma(exp: Experiment, taplog, taps):
     if taplog is None:
         return exp.gamma, ("sequence metadata" if exp.gamma is not None else None)
@@ -268,7 +281,7 @@ def _md_table(df: pd.DataFrame, cols, fmt="{:.4g}", max_rows=12) -> str:
 
 
 def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list, figures: list, taplog,
-            gal: pd.DataFrame | None) -> str:
+            gal: pd.DataFrame | None, hashes: dict) -> str:
     D = s["diameter_um"]
     js = s["jumps"]
     L = [f"# tapjump analysis of `{exp.path}`", "",
@@ -278,6 +291,7 @@ def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list,
          f"{s['n_particles']} particles, {s['n_positions']} positions",
          f"- images: `{exp.sequence_path}`" if exp.sequence_path else "- images: none (gallery without slices)",
          f"- accelerometer log: `{taplog}`" if taplog else "- accelerometer log: none",
+         "- files read: " + ", ".join(f"`{k}` ({v[:19]}…)" for k, v in hashes.items()),
          f"- bead diameter D = {D:g} µm; layers of {cfg.layer_D:g} D from z = {s['z0_um']:.1f} µm",
          "- parameters (`analysis.json`):", "", "```json",
          re.sub(r"\[\s+([^\[\]]*?)\s+\]", lambda m: "[" + re.sub(r"\s+", " ", m.group(1)) + "]", cfg.to_json()),
@@ -405,6 +419,7 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
     elif gallery:
         notes.append("no images known for these positions: the gallery shows trajectories only")
     figures = []
+    hashes = _hashes(exp.files + ([Path(taplog)] if taplog is not None else []))
     with atomic_path(out, overwrite=overwrite) as tmp:
         tmp.mkdir(parents=True)
         for name, df in tables.items():
@@ -426,9 +441,9 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
                                taps_around=cfg.gallery_taps, max_jumps=cfg.gallery_max, progress=progress)
             tables["gallery"] = gal
             _write_table(gal, tmp, "gallery")
-        (tmp / "report.md").write_text(_report(exp, cfg, tables, summary, notes, figures, taplog, gal))
+        (tmp / "report.md").write_text(_report(exp, cfg, tables, summary, notes, figures, taplog, gal, hashes))
         side = {"software": {"name": "tapjump", "version": _software()}, "config": cfg.to_dict(),
-                "input": {"path": str(exp.path), "kind": exp.kind,
+                "input": {"path": str(exp.path), "kind": exp.kind, "hashes": hashes,
                           "sequence": None if exp.sequence_path is None else str(exp.sequence_path),
                           "taplog": None if taplog is None else str(taplog)},
                 "units": {"length": "um", "msd_D2": "bead diameters squared", "lag": "taps"},
