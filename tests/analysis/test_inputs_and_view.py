@@ -187,6 +187,17 @@ def test_gamma_from_the_sequence_metadata_drives_the_rate_and_voronoi_can_skip_t
     (trk / "run.json").write_text(json.dumps({"diameter_um": D, "input": {"path": str(seq)}}))
     exp = load_experiment(trk)
     assert list(exp.gamma["tap"]) == [1, 2, 3, 4, 5] and exp.sequence_path == seq
+    # a run.json naming images that moved: said, and --seq finds them
+    (trk / "run.json").write_text(json.dumps({"diameter_um": D, "input": {"path": str(tmp_path / "moved")}}))
+    moved = load_experiment(trk)
+    assert moved.sequence_path is None and moved.missing_sequence == str(tmp_path / "moved")
+    assert load_experiment(trk, sequence=seq).sequence_path == seq
+    with pytest.raises(SequenceError, match="image sequence does not exist"):
+        load_experiment(trk, sequence=tmp_path / "nope")
+    r = analyze(trk, tmp_path / "m", config=AnalysisConfig(bootstrap=0), progress=False)
+    assert any("are not there" in n and "--seq" in n for n in r.notes)
+    (trk / "run.json").write_text(json.dumps({"diameter_um": D, "input": {"path": "../seq"}}))   # relative
+    assert load_experiment(trk).sequence_path == trk / "../seq"
     res = analyze(trk, config=AnalysisConfig(bootstrap=0, voronoi_every=2, gamma_bins=2), progress=False,
                   gallery=False)
     note = res.summary["jump_gamma_note"]

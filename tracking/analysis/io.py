@@ -51,6 +51,9 @@ class Experiment:
         Height of the container floor, µm, where known.
     files : list of pathlib.Path
         The files read (their hashes go into ``analysis.json``).
+    missing_sequence : str or None
+        The image sequence the tracker's ``run.json`` names when it is not there (moved or on
+        another machine).
     """
 
     positions: pd.DataFrame
@@ -63,6 +66,7 @@ class Experiment:
     meta: dict = field(default_factory=dict)
     z_floor_um: float | None = None
     files: list = field(default_factory=list)
+    missing_sequence: str | None = None
 
     @property
     def taps(self) -> np.ndarray:
@@ -151,7 +155,7 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
     if not path.exists():
         raise SequenceError(path, "does not exist", "give the output folder of `tapjump track` (or a simulation "
                             "run, or a rendered sequence with truth.parquet)")
-    catalogue, meta, seq_path, z_floor = None, {}, None, None
+    catalogue, meta, seq_path, z_floor, missing_seq = None, {}, None, None, None
     if path.is_file():
         pos = _read_table(path)
         kind, D = "tracked", diameter_um or 600.0
@@ -162,8 +166,13 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
         catalogue = _read_table(jp) if jp.is_file() else None
         D = float(diameter_um or meta.get("diameter_um") or 600.0)
         inp = (meta.get("input") or {}).get("path")
-        if inp and Path(inp).exists():
-            seq_path = Path(inp)
+        if inp:
+            for cand in (Path(inp), path / inp):     # as written, or relative to the tracked folder
+                if cand.exists():
+                    seq_path = cand
+                    break
+            else:
+                missing_seq = str(inp)
         z_floor = (meta.get("scene") or {}).get("z_floor_um")
         kind = "tracked"
     elif (path / "positions.zarr").exists():
@@ -195,7 +204,10 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
                             "truth.parquet (renderer)",
                             "run `tapjump track SEQ --out DIR` first and give DIR")
     if sequence is not None:
-        seq_path = Path(sequence)
+        seq_path, missing_seq = Path(sequence), None
+        if not seq_path.exists():
+            raise SequenceError(seq_path, "the image sequence does not exist",
+                                "give the folder or file `tapjump track` read (or leave --seq out)")
     _check_columns(pos, path, "positions table")
     pos = pos.sort_values(["tap", "particle"], kind="stable").reset_index(drop=True)
     pos["tap"] = pos["tap"].astype(np.int64)
@@ -208,7 +220,7 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
                  "sequence.json"), "simulation": ("run.json", "jumps.parquet")}[kind]
         files = [path / n for n in names if (path / n).is_file()]
     return Experiment(pos, catalogue, D, kind, path, seq_path, gamma, meta,
-                      None if z_floor is None else float(z_floor), files)
+                      None if z_floor is None else float(z_floor), files, missing_seq)
 
 
 def trajectories(positions: pd.DataFrame) -> pd.DataFrame:

@@ -416,6 +416,9 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
             seq = open_sequence(exp.sequence_path)
         except SequenceError as exc:
             notes.append(f"the images at {exp.sequence_path} cannot be read ({exc.problem}): gallery without slices")
+    elif gallery and exp.missing_sequence:
+        notes.append(f"the images named in run.json ({exp.missing_sequence}) are not there: the gallery shows "
+                     "trajectories only (give the sequence with --seq)")
     elif gallery:
         notes.append("no images known for these positions: the gallery shows trajectories only")
     figures = []
