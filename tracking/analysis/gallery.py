@@ -224,7 +224,7 @@ def jump_figure(j, positions: pd.DataFrame, *, seq=None, images=None, diameter_u
 
 
 def contact_sheet(catalogue: pd.DataFrame, positions: pd.DataFrame, *, seq, diameter_um: float, path,
-                  images=None, cols: int = 6) -> Path | None:
+                  images=None, cols: int = 6, max_thumbs: int = 60) -> Path | None:
     """All jumps on one page: the slice at the height after each jump, image after its tap.
 
     Parameters
@@ -243,6 +243,8 @@ def contact_sheet(catalogue: pd.DataFrame, positions: pd.DataFrame, *, seq, diam
         Image cache (internal).
     cols : int
         Thumbnails per row.
+    max_thumbs : int
+        At most this many thumbnails (the first ones of ``catalogue``; the title says how many of how many).
 
     Returns
     -------
@@ -255,6 +257,8 @@ def contact_sheet(catalogue: pd.DataFrame, positions: pd.DataFrame, *, seq, diam
     plt = _mpl()
     R = 0.5 * diameter_um
     images = images if images is not None else _Images(seq)
+    n_all = len(catalogue)
+    catalogue = catalogue.iloc[:max_thumbs]
     n = len(catalogue)
     cols = min(cols, n)
     rows = math.ceil(n / cols)
@@ -273,7 +277,8 @@ def contact_sheet(catalogue: pd.DataFrame, positions: pd.DataFrame, *, seq, diam
                     title=f"t{t} p{int(j.particle)} {float(j.d_D):.2f} D", thumb=True)
     for ax in axes.ravel()[n:]:
         ax.axis("off")
-    fig.suptitle(f"{n} jumps: slice at the new height, image after the tap (red dashed: before, solid: after)",
+    shown = f"{n} jumps" if n == n_all else f"the first {n} of {n_all} jumps"
+    fig.suptitle(f"{shown}: slice at the new height, image after the tap (red dashed: before, solid: after)",
                  fontsize=9)
     fig.tight_layout()
     path = Path(path)
