@@ -76,10 +76,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_validate)
     p = sub.add_parser("bench", help="run a benchmark (speed and accuracy figures, not a test)",
-                       description="Benchmarks print and save their figures; run one by name.")
+                       description="Benchmarks print and save their figures; run one by name. Without a name: "
+                                   "the sim, render and track benchmarks on quick settings, repeated, in one "
+                                   "markdown report (machine, date, medians).")
+    p.add_argument("--report-out", dest="report_out", default="bench-report",
+                   help="without a benchmark name: the report's folder (default ./bench-report)")
+    p.add_argument("--repeats", dest="report_repeats", type=int, default=3,
+                   help="without a benchmark name: repeats of each timing, the median reported (default 3)")
+    p.add_argument("--minimal", dest="report_minimal", action="store_true",
+                   help="without a benchmark name: tiny sizes (seconds; for tests)")
     bsub = p.add_subparsers(dest="benchmark", metavar="BENCHMARK")
     for name, module in _available_benchmarks():
         bp = bsub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0])
         module.add_arguments(bp)
         bp.set_defaults(func=module.run)
-    p.set_defaults(func=lambda args: p.print_help() or 0)
+    p.set_defaults(func=_bench_all)
+
+
+def _bench_all(args) -> int:
+    from ._bench_report import BenchReportConfig, run_all
+
+    run_all(BenchReportConfig(out=args.report_out, repeats=args.report_repeats, minimal=args.report_minimal))
+    return 0
