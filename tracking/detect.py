@@ -146,7 +146,53 @@ def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 
     r = math.sqrt(max(c + xc**2 + yc**2, 0.0))
     # the edge pixels lie just outside the wall: move half a pixel in
     r -= 0.5 * 0.5 * (voxel_um[1] + voxel_um[2])
+    if img.shape[0] > 1:
+        return _refine_wall(f, (float(yc), float(xc)), float(r), voxel_um=voxel_um, origin_um=origin_um)
     return Container((float(yc), float(xc)), float(2 * r))
+
+
+def _refine_wall(norm, axis_yx, r, *, voxel_um, origin_um, width_px: float = 6.0, pct: float = 90.0):
+    """Sub-pixel wall: fit a blurred circular step to each column's high percentile near the wall.
+
+    The pixel-edge circle of :func:`find_container` sits a few micrometres out
+    (the maximum over z of a noisy column is biased bright), and beads touching
+    the wall inherit that error.  Every column crosses fluid in more than
+    ``100 - pct`` % of its slices inside the container and never outside, so the
+    ``pct`` percentile over z is a bright plateau inside and a dark one outside
+    (noise moves both alike); ``lo + (hi - lo) erfc((rho - r) / (sqrt 2 s)) / 2``
+    is fitted to it on the pixels within ``width_px`` pixels of the first circle
+    (axis, radius, blur width and the two levels free).  The first circle is
+    kept if the fit fails or moves it by more than two pixels.
+    """
+    from scipy.optimize import least_squares
+    from scipy.special import erfc
+
+    dyx = 0.5 * (voxel_um[1] + voxel_um[2])
+    y = origin_um[1] + voxel_um[1] * np.arange(norm.shape[1])
+    x = origin_um[2] + voxel_um[2] * np.arange(norm.shape[2])
+    rho0 = np.hypot(y[:, None] - axis_yx[0], x[None, :] - axis_yx[1])
+    band = np.abs(rho0 - r) < width_px * dyx
+    if band.sum() < 20:
+        return Container(axis_yx, 2 * r)
+    jj, ii = np.nonzero(band)
+    prof = np.percentile(norm[:, jj, ii], pct, axis=0).astype(np.float64)
+    yy, xx = y[jj], x[ii]
+
+    def resid(p):
+        ay, ax, rr, sw, lo, hi = p
+        rho = np.hypot(yy - ay, xx - ax)
+        return lo + (hi - lo) * 0.5 * erfc((rho - rr) / (math.sqrt(2.0) * abs(sw) + 1e-9)) - prof
+
+    p0 = [axis_yx[0], axis_yx[1], r, dyx, float(np.percentile(prof, 5)), float(np.percentile(prof, 95))]
+    try:
+        fit = least_squares(resid, p0, x_scale=[dyx, dyx, dyx, dyx, 0.1, 0.1])
+    except (ValueError, FloatingPointError):
+        return Container(axis_yx, 2 * r)
+    ay, ax, rr = fit.x[:3]
+    if not (fit.success and np.all(np.isfinite(fit.x)) and abs(rr - r) < 2 * dyx
+            and math.hypot(ay - axis_yx[0], ax - axis_yx[1]) < 2 * dyx):
+        return Container(axis_yx, 2 * r)
+    return Container((float(ay), float(ax)), float(2 * rr))
 
 
 def find_floor(norm, inside=None, *, voxel_um, origin_um, fluid_fraction: float = 0.05) -> float | None:

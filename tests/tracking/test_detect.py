@@ -81,3 +81,23 @@ def test_floor_is_found_below_the_fluid():
     assert find_floor(norm, voxel_um=VOX, origin_um=(100.0, 0, 0)) == pytest.approx(100 + 24 * 4.5)
     assert find_floor(np.ones((5, 4, 4)), voxel_um=VOX, origin_um=(0, 0, 0)) is None
     assert isinstance(Container((0, 0), 10).to_dict(), dict)
+
+
+def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack():
+    """A realistic render (PSF 12 um laterally, shot + read noise, beads against the wall): the sub-pixel
+    wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone was ~6 um wide)."""
+    from simulation.render import RenderParams, Window, render_image
+
+    params = RenderParams.preset("realistic", container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
+                                 seed=2)
+    ang = np.linspace(0, 2 * np.pi, 7)[:-1]
+    c = np.column_stack([np.full(6, 320.0), 1300.0 + 890.0 * np.sin(ang), 1250.0 + 890.0 * np.cos(ang)])
+    c = np.vstack([c, [[320.0, 1300.0, 1250.0], [920.0, 1300.0, 1250.0]]])
+    win = Window((0.0, 2500.0), (0.0, 2600.0), (0.0, 1300.0))
+    img = render_image(c, np.full(len(c), 300.0), params, win)
+    vox = tuple(params.voxel_um)
+    origin = tuple(0.5 * v for v in vox)   # Window from 0: voxel centres half a voxel in
+    cont = find_container(img, voxel_um=vox, origin_um=origin)
+    assert cont is not None
+    assert cont.diameter_um == pytest.approx(2400.0, abs=1.5)
+    assert np.hypot(cont.axis_yx_um[0] - 1300.0, cont.axis_yx_um[1] - 1250.0) < 1.5
