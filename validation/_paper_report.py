@@ -154,6 +154,8 @@ def summarise(cfg: PaperConfig, analyses: dict) -> dict:
         r["phi_final_per_seed"] = fin
         r["phi_final"] = mean_se(fin)
         r["phi_max"] = float(P.max())
+        pm = P.mean(axis=0)
+        r["phi_min"] = (float(pm.min()), int(np.argmin(pm)))
         r["phi_rise"] = mean_se([f - p[0] for f, p in zip(fin, P)])
         k10 = max(1, T // 10)
         rise10 = [(np.mean(p[max(1, k10 - k10 // 10):k10 + k10 // 10 + 1]) - p[0]) / (f - p[0])
@@ -254,18 +256,24 @@ def _hist_panel(ax, x, fit, title):
         ax.set_title(title, fontsize=9)
         return
     s = fit["sigma"]
-    lim = max(8 * s, float(np.max(np.abs(x))) * 1.02)
-    bw = max(fit["bin_width"], 2 * lim / 400)
-    edges = np.arange(-lim, lim + bw, bw)
+    q1, q3 = np.percentile(x, [25, 75])
+    w = max((q3 - q1) / 1.349, s)
+    lim = min(float(np.max(np.abs(x - fit["mu"]))) * 1.02, 20 * w)
+    bw = max(fit["bin_width"], 2 * lim / 200)
+    edges = fit["mu"] + np.arange(-lim, lim + bw, bw) - 0.5 * bw
     h, _ = np.histogram(x, bins=edges)
     c = 0.5 * (edges[1:] + edges[:-1])
     ok = h > 0
-    ax.semilogy(c[ok], h[ok] / (x.size * bw), ".", ms=3, color="k", label=f"{x.size} displacements")
-    xs = np.linspace(-lim, lim, 800)
+    dens = h / (x.size * bw)
+    outside = int(np.sum((x < edges[0]) | (x > edges[-1])))
+    ax.semilogy(c[ok], dens[ok], ".", ms=3, color="k",
+                label=f"{x.size} displacements ({outside} beyond the axes)")
+    xs = np.linspace(edges[0], edges[-1], 800)
     with np.errstate(under="ignore"):
         gd = fit["amplitude"] / (x.size * fit["bin_width"]) * np.exp(-0.5 * ((xs - fit["mu"]) / s) ** 2)
-    ax.semilogy(xs, gd, "r-", lw=1, label=f"Gaussian fit, sigma = {s:.2g} D")
-    ax.set_ylim(0.5 / (x.size * bw), None)
+    lo = 0.5 * dens[ok].min()
+    ax.semilogy(xs[gd > lo], gd[gd > lo], "r-", lw=1, label=f"Gaussian fit of the core, sigma = {s:.2g} D")
+    ax.set_ylim(lo, 3 * max(dens.max(), gd.max()))
     ax.set_xlabel("per-tap displacement dx (D)")
     ax.set_ylabel("probability density (1/D)")
     ax.set_title(title, fontsize=9)
@@ -401,8 +409,9 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
         rf = J["rise_fraction_at_T10"]
         rows.append(("Phi increases quickly at the beginning, then slowly approaches an asymptote",
                      "fig. 4",
-                     f"Phi_0 {_ms(J['phi0'])} -> final {_ms(J['phi_final'])}; fraction of the rise reached by "
-                     f"tap {T // 10} (T/10): {_ms(rf, 2)}",
+                     f"Phi_0 {_ms(J['phi0'])} -> final {_ms(J['phi_final'])}; Phi first falls to "
+                     f"{_f(J['phi_min'][0])} (tap {J['phi_min'][1]} of the mean curve); fraction of the rise reached "
+                     f"by tap {T // 10} (T/10): {_ms(rf, 2)}",
                      "agrees" if math.isfinite(rf[0]) and rf[0] > 0.5 and J["phi_rise"][0] > 0 else
                      "disagrees (rise not front-loaded)" if math.isfinite(rf[0]) else "cannot tell"))
         rows.append(("Bulk Phi stays below random close packing (issue 3: never above 0.645)", "-",

@@ -369,7 +369,12 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
     todo.sort(key=lambda item: (item[0]["seed"], MODES.index(item[0]["mode"])))  # seed 1 of both modes first
     if todo:
         nw = max(1, min(int(workers or os.cpu_count() or 1), len(todo)))
-        tasks = [dask.delayed(_simulate_task, pure=False)(sc.to_dict(), str(p)) for _, sc, p in todo]
+        # explicit keys: the local scheduler starts independent tasks from the largest key down
+        # (random keys would give a random order), so the first run to do gets the largest
+        n = len(todo)
+        tasks = [dask.delayed(_simulate_task, pure=False)(sc.to_dict(), str(p),
+                                                          dask_key_name=f"simulate-{n - 1 - i:04d}-{p.name}")
+                 for i, (_, sc, p) in enumerate(todo)]
         watcher = _TapWatcher([p for _, _, p in todo], total=cfg.taps * len(todo), progress=progress)
         watcher.start()
         try:
