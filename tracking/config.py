@@ -42,8 +42,10 @@ class TrackConfig:
         Smallest fraction of a bead (by the distance-transform peak, in R) that
         is seeded.
     search_range_D : float
-        Linking search range in bead diameters (jumps are 0.4-0.5 D, no other
-        centre can be closer than 1 D).
+        Linking search range in bead diameters.  Hard spheres touch at 1 D, so
+        below 1 D no neighbour of a bead can be a candidate for it, and jumps up
+        to the range keep their identity (0.6 D lost the 0.6-0.86 D jumps of a
+        realistic scene: they came out as a lost and a new bead).
     memory : int
         Taps a bead may vanish (leaving and re-entering the volume) and keep its id.
     layer_D : float
@@ -51,7 +53,9 @@ class TrackConfig:
     jump_ratio : float
         A jump moves more than ``jump_ratio`` times its layer's mean displacement ...
     jump_min_D : float
-        ... and more than this absolute floor, in D.
+        ... and more than this absolute floor, in D (default 0.15 D: where
+        DESIGN.md's ambiguous band starts; 0.1 D catalogued real 0.12-0.135 D
+        moves that the shared definition calls no jump).
     cage_min_change : int
         Neighbours lost plus gained (Delaunay) for the cage test to count as broken.
     workers : int
@@ -70,11 +74,11 @@ class TrackConfig:
     warm_sweeps: int = 1
     lost_chi: float = 1.5
     min_visible: float = 0.35
-    search_range_D: float = 0.6
+    search_range_D: float = 0.95
     memory: int = 3
     layer_D: float = 1.0
     jump_ratio: float = 10.0
-    jump_min_D: float = 0.1
+    jump_min_D: float = 0.15
     cage_min_change: int = 2
     workers: int = 1
     max_shift_D: float = 0.5

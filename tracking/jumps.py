@@ -41,7 +41,7 @@ def delaunay_neighbours(points: np.ndarray, ids: np.ndarray) -> dict[int, set[in
     return out
 
 
-def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10.0, jump_min_D: float = 0.1,
+def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10.0, jump_min_D: float = 0.15,
                layer_D: float = 1.0, cage_min_change: int = 2, trim: float = 5.0) -> tuple[pd.DataFrame, str]:
     """Jump catalogue of a linked positions table.
 

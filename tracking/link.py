@@ -3,8 +3,8 @@
 The whole field may shift between taps (the sample moves on the stage); that
 rigid shift is measured from the images (phase correlation, see
 :func:`register_shift`) and removed before linking, so trackpy's search range
-only has to cover bead motion: 0.6 D catches jumps of 0.4-0.5 D, and no other
-centre can lie within 1 D of a bead (hard spheres).  Compaction drift differs
+only has to cover bead motion: 0.95 D catches jumps of up to 0.95 D, and no other
+centre can lie within 1 D of a bead (hard spheres touch at 1 D).  Compaction drift differs
 between layers, so the drift is the *median* displacement per horizontal
 layer (robust to jumpers, unlike trackpy's mean ``compute_drift``).
 """
@@ -88,7 +88,7 @@ def _layers(z_um, diameter_um, layer_D, z0=None):
     return np.floor((np.asarray(z_um) - z0) / (layer_D * diameter_um)).astype(np.int64)
 
 
-def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float = 0.6, memory: int = 3,
+def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float = 0.95, memory: int = 3,
               shifts: pd.DataFrame | None = None) -> pd.DataFrame:
     """Link the beads of all taps into trajectories (adds ``particle``).
 
