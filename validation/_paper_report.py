@@ -59,11 +59,13 @@ def gaussian_fit(x: np.ndarray) -> dict:
 
     The core width is taken robustly, w = IQR / 1.349 (the standard deviation
     of a Gaussian with that interquartile range; the sample standard
-    deviation is inflated by the jumps themselves).  The histogram in bins of
-    w / 4 within 4 w of the median is fitted by least squares with
-    A exp(-(x - mu)^2 / (2 sigma^2)) (:func:`scipy.optimize.curve_fit`), and
-    the tails are measured against that fit: ``tail3`` = P(|x - mu| > 3
-    sigma), 0.0027 for a Gaussian.
+    deviation is inflated by the jumps themselves).  In bins of w / 8 within
+    2 w of the median, a parabola is fitted to the log of the counts
+    (weights sqrt(count), Poisson errors), i.e. a Gaussian
+    A exp(-(x - mu)^2 / (2 sigma^2)) fitted to the core of the histogram on the
+    log scale it is drawn on; the tails are measured against it:
+    ``tail3`` = P(|x - mu| > 3 sigma), 0.0027 for a Gaussian (a Laplace
+    distribution gives ~0.02).
 
     Parameters
     ----------
@@ -79,7 +81,6 @@ def gaussian_fit(x: np.ndarray) -> dict:
         ``tail3_gauss, tail5_gauss`` the Gaussian values; ``tail3_ratio`` =
         tail3 / tail3_gauss.  NaNs for fewer than 20 values.
     """
-    from scipy.optimize import curve_fit
     from scipy.special import erfc
     from scipy.stats import kurtosis
 
@@ -92,28 +93,24 @@ def gaussian_fit(x: np.ndarray) -> dict:
     std = float(np.std(x, ddof=1))
     q1, med, q3 = (float(v) for v in np.percentile(x, [25, 50, 75]))
     w = (q3 - q1) / 1.349 if q3 > q1 else std
-    bw = w / 4.0
+    bw = w / 8.0
     edges = med + bw * (np.arange(-16, 18) - 0.5)
     h, _ = np.histogram(x, bins=edges)
     c = 0.5 * (edges[1:] + edges[:-1])
-
-    def g(t, a, mu, s):
-        return a * np.exp(-0.5 * ((t - mu) / s) ** 2)
-
-    try:
-        with np.errstate(all="ignore"):
-            (a, mu, s), _ = curve_fit(g, c, h.astype(float), p0=(float(h.max()), med, w))
-        s = abs(float(s))
-        if not (math.isfinite(s) and s > 0 and math.isfinite(a) and math.isfinite(mu)):
-            raise RuntimeError("fit failed")
-    except (RuntimeError, ValueError):
-        a, mu, s = float(h.max()), med, w
+    ok = h > 0
+    mu, s, a = med, w, float(h.max())
+    if ok.sum() >= 5:
+        p = np.polyfit(c[ok] - med, np.log(h[ok]), 2, w=np.sqrt(h[ok]))
+        if p[0] < 0:
+            s = math.sqrt(-1.0 / (2.0 * p[0]))
+            mu = med - p[1] / (2.0 * p[0])
+            a = float(np.exp(p[2] - p[1] ** 2 / (4.0 * p[0])))
     dev = np.abs(x - mu)
     t3 = float(np.mean(dev > 3 * s))
     t5 = float(np.mean(dev > 5 * s))
     g3 = float(erfc(3 / math.sqrt(2)))
     g5 = float(erfc(5 / math.sqrt(2)))
-    return {"n": int(x.size), "mu": float(mu), "sigma": s, "amplitude": float(a), "bin_width": bw,
+    return {"n": int(x.size), "mu": float(mu), "sigma": float(s), "amplitude": a, "bin_width": bw,
             "std": std, "kurtosis_excess": float(kurtosis(x, fisher=True)),
             "tail3": t3, "tail5": t5, "tail3_gauss": g3, "tail5_gauss": g5, "tail3_ratio": t3 / g3}
 
@@ -700,7 +697,8 @@ def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings,
         L.append("![histogram](figures/dx_hist.png)\n")
         f = hist["sim_fit"]
         L.append(f"Simulation ({hist['sim_run']}, beads in the bulk slab, taps {cfg.hist_taps[0]}-"
-                 f"{cfg.hist_taps[1]}): least-squares Gaussian fit of the core (bins w/4 within 4 w, w = IQR/1.349) "
+                 f"{cfg.hist_taps[1]}): Gaussian fitted to the core (parabola in log counts, bins w/8 within 2 w, "
+                 f"w = IQR/1.349) "
                  f"mu = {_g(f['mu'])} D, sigma = {_g(f['sigma'])} D (sample standard deviation {_g(f['std'])} D); "
                  f"fraction beyond 3 sigma {_g(f['tail3'])} (Gaussian {_g(f['tail3_gauss'])}), beyond 5 sigma "
                  f"{_g(f['tail5'])} (Gaussian {_g(f['tail5_gauss'])}); excess kurtosis "
