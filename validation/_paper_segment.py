@@ -150,6 +150,10 @@ def render_and_track(cfg, out, run_path, *, progress: bool = True) -> dict:
     # stack costs minutes and is not what this report is about
     tcfg = TrackConfig(diameter_um=params.diameter_um, psf_sigma_um=(params.psf_sigma_z_um, params.psf_sigma_xy_um),
                        workers=1)
+    saved = seg / "track" / "parts" / "config.json"
+    if saved.exists() and json.loads(saved.read_text()) != json.loads(tcfg.to_json()):
+        import shutil  # tracked with another tracker configuration (or version): this cache is ours, redo it
+        shutil.rmtree(seg / "track")
     res = track(images, seg / "track", config=tcfg, progress=progress)
     t_track = time.perf_counter() - t0
     truth = pd.read_parquet(images / "truth.parquet")
