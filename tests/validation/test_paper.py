@@ -217,3 +217,18 @@ def test_foreign_run_is_refused(quick, tmp_path):
     (p / "run.json").write_text(json.dumps(meta))
     with pytest.raises(ParameterError, match="other parameters"):
         run_simulations(PaperConfig.quick_config(), tmp_path, workers=1, progress=False)
+
+
+def test_segment_retracked_after_a_tracker_change(quick, tmp_path):
+    from validation._paper_segment import render_and_track
+
+    out, _ = quick
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    saved = copy / "segment" / "track" / "parts" / "config.json"
+    cfg = json.loads(saved.read_text())
+    cfg["search_range_D"] = cfg["search_range_D"] + 0.01  # as if the tracker's defaults had changed
+    saved.write_text(json.dumps(cfg))
+    info = render_and_track(PaperConfig.quick_config(), copy, run_dir(copy, "jumps", 0), progress=False)
+    assert json.loads(saved.read_text())["search_range_D"] == pytest.approx(cfg["search_range_D"] - 0.01)
+    assert info["score"]["recall"] > 0.8 and info["render_s"] < 5  # images reused, taps tracked again
