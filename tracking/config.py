@@ -34,7 +34,10 @@ class TrackConfig:
         Start each tap from the previous tap's positions and re-detect only
         where the image disagrees with the prediction.
     warm_sweeps : int
-        Refinement sweeps on a warm tap.
+        Refinement sweeps on a warm tap (2: after one sweep every bead was fitted
+        against its neighbours' previous-tap positions, and the warm taps' errors
+        were 1.5-5x the cold tap's, growing with the cage motion; a second sweep
+        brings them back to the cold level for ~40 % more warm time).
     lost_chi : float
         A warm fit whose residual RMS exceeds ``lost_chi`` times the tap's median
         is treated as lost (jumped or left): it is dropped and its region re-detected.
@@ -71,7 +74,7 @@ class TrackConfig:
     n_sweeps: int = 3
     n_iter: int = 8
     warm_start: bool = True
-    warm_sweeps: int = 1
+    warm_sweeps: int = 2
     lost_chi: float = 1.5
     min_visible: float = 0.35
     search_range_D: float = 0.95
