@@ -209,9 +209,9 @@ def build_report(before: dict, after: dict, sim: dict, render: dict, track_rows:
         ref = tp[0]
         lines += ["", f"Against {ref['method']} (same stacks, same run; > 1: tapjump faster / more accurate):", ""]
         for r in tj:
-            lines.append(f"- {r['method']}: first tap {_fmt(ref['first_tap_s'] / r['first_tap_s'], '.2f')}x, "
-                         f"later taps {_fmt(ref['later_tap_s'] / r['later_tap_s'], '.2f')}x, "
-                         f"centre RMSE {_fmt(ref['rmse_D'] / r['rmse_D'], '.1f')}x")
+            lines.append(f"- {r['method']}: first tap {_fmt(ref['first_tap_s'] / r['first_tap_s'])}x, "
+                         f"later taps {_fmt(ref['later_tap_s'] / r['later_tap_s'])}x, "
+                         f"centre RMSE {_fmt(ref['rmse_D'] / r['rmse_D'])}x")
     if seconds:
         lines += ["", "Wall time of each benchmark: " + ", ".join(f"{k} {_fmt(v, '.0f')} s"
                                                                   for k, v in seconds.items()) + "."]

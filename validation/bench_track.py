@@ -9,10 +9,16 @@ everything against the exact truth with :func:`validation.score.score`, and
 writes into ``--out``:
 
 ``bench_track.csv`` / ``bench_track.md``
-    One row per (scene, method): seconds per stack (first tap, later taps),
-    recall, precision, centre RMSE per axis in D, RMSE over the Cramer-Rao
-    bound, jump recall, machine load; the markdown adds the speed and accuracy
-    ratios to trackpy measured in this run.
+    One row per (scene, method): ``first_tap_s`` (wall seconds of the first,
+    cold tap), ``later_tap_s`` (median over the later taps: warm where the
+    setting warm-starts), ``s_per_stack`` (``later_tap_s``, or the first tap's
+    with one tap), ``link_s`` (trackpy: ``link``; tapjump: the wall time
+    outside the per-tap work: linking, jumps, writing), recall, precision,
+    centre RMSE per axis and combined (RMS over axes) in D, RMSE over the
+    Cramer-Rao bound, displacement RMSE, jump recall, ``pareto`` (on its
+    scene's front), the 1-minute load before and after, the tracker's
+    per-stage seconds and skipped fraction; the markdown adds the speed and
+    accuracy ratios to each trackpy variant measured in this run.
 ``pareto.png``
     Seconds per stack against centre RMSE (D), log axes, trackpy included.
 ``bench_track.json``
@@ -42,9 +48,10 @@ __all__ = ["BenchTrackConfig", "SCENES", "SETTINGS", "trackpy_baseline", "run_tr
 
 #: scene name -> (render preset, image shape (Z, Y, X) in voxels, render overrides, tracker settings swept)
 SCENES = {
-    "realistic": ("realistic", (100, 256, 256), {}, ("default", "psf given", "cold", "fast, psf given")),
-    "lowsnr": ("lowsnr", (100, 256, 256), {}, ("default", "psf given", "cold", "fast, psf given")),
-    "large": ("realistic", (240, 500, 500), {}, ("default", "fast, psf given")),
+    "realistic": ("realistic", (100, 256, 256), {},
+                  ("default", "psf given", "cold", "warm sweeps 2", "fast, psf given")),
+    "lowsnr": ("lowsnr", (100, 256, 256), {}, ("default", "psf given", "cold", "warm sweeps 2", "fast, psf given")),
+    "large": ("realistic", (240, 500, 500), {}, ("default", "fast, psf given", "psf given", "cold")),
     # CI-sized: coarse voxels (D = 25 px laterally) on a small window
     "quick": ("realistic", (32, 80, 80), {"voxel_um": [48.0, 24.0, 24.0]}, ("default", "fast, psf given")),
 }
@@ -56,8 +63,8 @@ SETTINGS = {
     "cold": {"warm_start": False},
     "fast": {"n_sweeps": 1, "n_iter": 4},
     "fast, psf given": {"n_sweeps": 1, "n_iter": 4, "psf_sigma_um": "psf"},
+    "warm sweeps 2": {"warm_sweeps": 2},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
-    "no warm sweeps": {"warm_sweeps": 1, "n_iter": 4},
 }
 
 #: trackpy variants: the issue's literal settings and the tuned ones (see :func:`trackpy_baseline`)
@@ -405,6 +412,12 @@ def _median(v):
     return float(np.median(v)) if v else math.nan
 
 
+def _stage_medians(taps) -> dict:
+    """Median seconds per tracker stage over ``taps`` (run.json ``taps`` entries), 2 decimals."""
+    names = sorted({k for t in taps for k in (t.get("stage_seconds") or {})})
+    return {k: round(_median([(t.get("stage_seconds") or {}).get(k, 0.0) for t in taps]), 2) for k in names}
+
+
 def run_dir_name(setting: str, repeat: int = 0) -> str:
     """Folder name of the tracker's outputs for ``setting`` (repeat ``repeat``) under ``runs/<scene>/``."""
     return f"{setting.replace(', ', '_').replace(' ', '_')}-{repeat}"
@@ -424,6 +437,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
         laters.append(_median(secs[1:]) if len(secs) > 1 else math.nan)
         walls.append(wall)
         stage0 = res.run["taps"][0].get("stage_seconds")
+        later_taps = res.run["taps"][1:]
     row = {"method": f"tapjump {setting}", "first_tap_s": _median(firsts), "later_tap_s": _median(laters),
            "link_s": max(0.0, _median([w - f - (lt if math.isfinite(lt) else 0) * (len(seq) - 1)
                                        for w, f, lt in zip(walls, firsts, laters)])),
@@ -431,7 +445,9 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
                                                            if k in ("n_sweeps", "n_iter", "warm_start",
                                                                     "warm_sweeps", "psf_sigma_um")}),
            "warnings": "; ".join(msgs), "first_tap_stage_s": json.dumps({k: round(v, 2) for k, v in
-                                                                        (stage0 or {}).items()})}
+                                                                        (stage0 or {}).items()}),
+           "later_tap_stage_s": json.dumps(_stage_medians(later_taps)),
+           "skipped_fraction": _median([t.get("skipped_fraction", math.nan) for t in later_taps])}
     row.update(_score_row(res.positions, truth, seq, params, jumps=res.jumps))
     return row
 
@@ -449,19 +465,19 @@ def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
            "link_s": _median(links), "modes": "", "config": json.dumps({"variant": variant,
                                                                          "mass_percentile": cfg.mass_percentile,
                                                                          "search_range_D": cfg.search_range_D}),
-           "warnings": "", "first_tap_stage_s": ""}
+           "warnings": "", "first_tap_stage_s": "", "later_tap_stage_s": "", "skipped_fraction": math.nan}
     row.update(_score_row(pos, truth, seq, params))
     return row
 
 
-COLUMNS = ["scene", "shape", "taps", "method", "first_tap_s", "later_tap_s", "s_per_stack", "link_s", "recall",
-           "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
+COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "link_s",
+           "recall", "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
            "disp_rmse_x_D", "jump_recall", "pareto", "load_before", "load_after", "finished_utc", "modes", "config",
-           "first_tap_stage_s", "warnings"]
+           "skipped_fraction", "first_tap_stage_s", "later_tap_stage_s", "warnings"]
 
 #: the columns of the markdown table
 MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "recall", "precision", "rmse_x_D",
-              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "load_before"]
+              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "repeats", "load_before"]
 
 
 def _row_key(scene: str, method: str) -> str:
@@ -473,7 +489,9 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
     """Run the benchmark described by ``cfg``; returns the table (pandas DataFrame).
 
     Rows already in ``cfg.out/rows/`` (a previous, interrupted run of the same
-    configuration) are kept, not re-run.
+    configuration) are kept, not re-run; the scenes in ``cfg.out/scenes/`` too.
+    A folder holding rows of other scenes (another source, taps, seed or
+    trackpy tuning) is refused rather than mixed.
 
     Parameters
     ----------
@@ -490,10 +508,18 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
 
     from acquisition import open_sequence
     from acquisition._atomic import atomic_write_text
-    from acquisition.errors import SequenceError
+    from acquisition.errors import ParameterError, SequenceError
     from simulation.render import RenderParams
 
     out = Path(cfg.out)
+    scene_keys = ("sequences", "source", "taps", "n_taps", "seed", "mass_percentile", "search_range_D")
+    if (out / "bench_track.json").is_file() and any((out / "rows").glob("*.json")):
+        old = json.loads((out / "bench_track.json").read_text()).get("config", {})
+        differ = [k for k in scene_keys if k in old and old[k] != cfg.to_dict()[k]]
+        if differ:
+            raise ParameterError(f"{out} holds rows of a run with other {', '.join(differ)} "
+                                 f"({', '.join(f'{k}={old[k]!r}' for k in differ)}); resume with the same values, "
+                                 "or give another --out")
     (out / "rows").mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "bench_track.json", json.dumps({"config": cfg.to_dict(), "machine": machine_info()},
                                                            indent=2))
@@ -544,7 +570,8 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
         else:
             row = _tapjump_row(name, seq, truth, params, method.split(" ", 1)[1], out / "runs" / name,
                                cfg.repeats, progress)
-        row.update(scene=name, shape="x".join(map(str, seq.shape)), taps=len(seq), load_before=round(load0, 2),
+        row.update(scene=name, shape="x".join(map(str, seq.shape)), taps=len(seq), repeats=cfg.repeats,
+                   load_before=round(load0, 2),
                    load_after=round(_load1(), 2), finished_utc=time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()))
         lt = row["later_tap_s"]
         row["s_per_stack"] = lt if math.isfinite(lt) else row["first_tap_s"]
@@ -554,6 +581,8 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
             f"{row['later_tap_s']:.2f} s/stack, recall {row['recall']:.3f}, precision {row['precision']:.3f}, "
             f"RMSE {row['rmse_D']:.2e} D" + (f" [{row['warnings']}]" if row.get("warnings") else ""))
     table = pd.DataFrame(rows)
+    if "repeats" in table.columns:    # rows saved before the column existed were single runs
+        table["repeats"] = table["repeats"].fillna(1).astype(int)
     table["pareto"] = _pareto_flags(table)
     table = table[[c for c in COLUMNS if c in table.columns]]
     write_outputs(table, out)
@@ -644,6 +673,7 @@ def plot_pareto(table, path) -> Path:
     from acquisition._atomic import atomic_path
 
     markers = {"tapjump default": "o", "tapjump psf given": "s", "tapjump cold": "v", "tapjump fast": "^",
+               "tapjump warm sweeps 2": "<",
                "tapjump fast, psf given": "D", "tapjump accurate": "P", "trackpy issue": "x", "trackpy tuned": "X"}
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     for k, (scene, g) in enumerate(table.groupby("scene", sort=False)):

@@ -99,6 +99,11 @@ def test_outputs_pareto_markdown_and_resume(report, capsys):
     printed = capsys.readouterr().out
     assert printed.count("done before, kept") == 2
     pd.testing.assert_frame_equal(pd.read_csv(out / "bench_track.csv"), before)
+    # other scenes into the same folder are refused, not mixed with these rows
+    with pytest.raises(ParameterError, match="seed"):
+        from validation.bench_track import BenchTrackConfig, bench_track
+
+        bench_track(BenchTrackConfig(out=str(out), scenes=["quick"], n_taps=2, seed=5), progress=False)
 
 
 def test_report_has_machine_date_and_medians(report):
@@ -130,7 +135,7 @@ def test_report_builder_takes_the_medians_it_is_given():
     text = build_report(mach, mach, sim, render, rows, BenchReportConfig(repeats=3))
     assert "| 256 | 8 | 0.0200 | 78.12 | 0.0300, 0.0200, 0.0100 |" in text
     assert "| 2 | 1, 3, 2 |" in text
-    assert "tapjump default: first tap 0.25x, later taps 2.00x, centre RMSE 40.0x" in text
+    assert "tapjump default: first tap 0.25x, later taps 2x, centre RMSE 40x" in text
 
 
 def test_pareto_flags_and_ratios():
