@@ -299,10 +299,15 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     n_refit = len(c0)
     lap("warm_refine")
 
+    # a bead's own previous residual is its reference: beads cut by a face or against the wall fit worse than
+    # the median on every tap, and judged against the median alone they were dropped and re-detected each tap
+    chi_prev = prev["chi"].to_numpy(float) if "chi" in prev.columns else np.full(len(c0), np.nan)
+
     def judge(r):
         moved = np.linalg.norm(r.centres - c0, axis=1)
         med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
-        return _plausible(r, radius_um, lo, hi), r.rms > config.lost_chi * med, moved
+        ref = np.fmax(med, np.nan_to_num(chi_prev, nan=med))
+        return _plausible(r, radius_um, lo, hi), r.rms > config.lost_chi * ref, moved
 
     plausible, misfit, moved = judge(res)
     suspicious = ~plausible | misfit | (moved > 0.05 * radius_um)
@@ -339,14 +344,28 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                            np.array([[np.percentile(img, 1), np.ptp(np.percentile(img, [1, 99])), 0, 0, 0]]), n_new, 0)
         lv_new[:, 2:] = 0.0
         focus = np.r_[np.zeros(len(res.centres), bool), np.ones(n_new, bool)]
-        near = _around(centres, focus, 2.2 * radius_um)
-        res3 = refine_stack(img, centres, radii, n_sweeps=config.n_sweeps, active=near,
-                            levels=np.vstack([res.levels, lv_new]), **kw)
-        _keep_frozen_stats(res3, _pad(res, n_new), near)
-        res = res3
-        n_refit += int(near.sum())
-        keep = _plausible(res, radius_um, lo, hi)
-        res, n_slices = _subset(res, keep), n_slices[keep]
+        levels = np.vstack([res.levels, lv_new])
+        # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
+        # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
+        res_new = refine_stack(img, centres, radii, n_sweeps=1, active=focus, levels=levels, **kw)
+        n_refit += n_new
+        keep = ~focus | _plausible(res_new, radius_um, lo, hi)
+        centres = np.where(focus[:, None], res_new.centres, centres)[keep]
+        radii = np.where(focus, res_new.radii, radii)[keep]
+        levels = np.where(focus[:, None], res_new.levels, levels)[keep]
+        n_slices, focus = n_slices[keep], focus[keep]
+        base = _pad(res, n_new)
+        base = _subset(base, keep)
+        if focus.any():
+            near = _around(centres, focus, 2.2 * radius_um)
+            res3 = refine_stack(img, centres, radii, n_sweeps=config.n_sweeps, active=near, levels=levels, **kw)
+            _keep_frozen_stats(res3, base, near)
+            res = res3
+            n_refit += int(near.sum())
+            keep = _plausible(res, radius_um, lo, hi)
+            res, n_slices = _subset(res, keep), n_slices[keep]
+        else:
+            res = _subset(base, np.ones(len(n_slices), bool))
         lap("new_refit")
     df = _table(res, res.centres, res.radii, n_slices, lo, hi)
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
