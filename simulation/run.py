@@ -283,7 +283,11 @@ def _loop(cfg: SimConfig, state: State, w: _Writer, progress: bool) -> None:
             if state.tap % cfg.checkpoint_every == 0:
                 w.flush(state)
     except (KeyboardInterrupt, _Terminate):
-        w.flush(state)
+        # an interrupt inside do_tap can leave the state one tap ahead of the rows (the tap advanced, its
+        # row not added): saving that state as the checkpoint would lose the tap's row on resume, so the
+        # last consistent checkpoint (the previous flush) is kept instead
+        if w.rows and int(w.rows[-1]["tap"]) == state.tap:
+            w.flush(state)
         bar.close()
         raise KeyboardInterrupt from None
     finally:

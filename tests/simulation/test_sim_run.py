@@ -90,6 +90,30 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch):
     assert b.taps.tolist() == list(range(7))
 
 
+def test_an_interrupt_inside_a_tap_loses_no_row_on_resume(tmp_path, monkeypatch):
+    """The interrupt lands after do_tap advanced the state but before its row was added (seen in a paper run:
+    phi.csv lacked tap 91); the resumed run must still equal the uninterrupted one, every tap present."""
+    simulate(_cfg(), tmp_path / "full", progress=False)
+    real = runmod.do_tap
+
+    def advance_then_die(cfg, state):
+        res = real(cfg, state)
+        if state.tap == 4:
+            raise KeyboardInterrupt
+        return res
+
+    monkeypatch.setattr(runmod, "do_tap", advance_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        simulate(_cfg(), tmp_path / "cut", progress=False)
+    monkeypatch.setattr(runmod, "do_tap", real)
+    simulate(None, tmp_path / "cut", resume=True, progress=False)
+    a, b = load_run(tmp_path / "full"), load_run(tmp_path / "cut")
+    assert b.phi["tap"].tolist() == list(range(7))
+    pd.testing.assert_frame_equal(a.phi, b.phi)
+    for f in range(a.n_frames):
+        np.testing.assert_array_equal(a.positions(f), b.positions(f))
+
+
 def test_resume_cuts_outputs_written_after_the_checkpoint(tmp_path):
     out = simulate(_cfg(taps=4), tmp_path / "r", progress=False)
     ck = (out / "checkpoint.npz").read_bytes()
