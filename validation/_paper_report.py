@@ -563,8 +563,15 @@ def build_report(cfg: PaperConfig, out, sims: pd.DataFrame, *, progress: bool = 
     missing = [r for r in times if r["status"] != "done"]
     analyses: dict = {m: [] for m in MODES}
     todo = [(m, s) for m in MODES for s in range(cfg.seeds) if run_dir(out, m, s).name in done]
+    from acquisition.errors import SequenceError
+
     for mode, seed in tqdm(todo, desc="analyse", unit="run", disable=not progress):
-        analyses[mode].append(analyse_run(cfg, run_dir(out, mode, seed), out / "analysis"))
+        try:
+            analyses[mode].append(analyse_run(cfg, run_dir(out, mode, seed), out / "analysis"))
+        except SequenceError as exc:  # a finished run with a hole in its record: listed, not used
+            row = next(r for r in times if r["run"] == run_dir(out, mode, seed).name)
+            row["status"] = f"unusable: {exc}"
+            missing.append(row)
     timings["analyse_s"] = time.perf_counter() - t0
     res = summarise(cfg, analyses)
     # histogram and trajectory: the first finished run with jumps

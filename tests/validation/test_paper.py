@@ -116,15 +116,11 @@ def test_quick_writes_every_output(quick):
 
 def test_runs_ran_in_parallel(quick):
     """Two workers: the first two runs overlap in time (dask's default batching once ran them one by one)."""
-    import datetime as dt
-
     out, _ = quick
-    spans = []
-    for p in (out / "runs").iterdir():
-        start = dt.datetime.fromisoformat(json.loads((p / "run.json").read_text())["created_utc"]).timestamp()
-        spans.append((start, (p / "checkpoint.npz").stat().st_mtime))
-    spans.sort()
-    assert spans[1][0] < spans[0][1] - 1.0  # the second started before the first ended (1 s resolution)
+    # run.json is written once the initial packing is settled, the checkpoint last (ns file times)
+    spans = sorted(((p / "run.json").stat().st_mtime_ns, (p / "checkpoint.npz").stat().st_mtime_ns)
+                   for p in (out / "runs").iterdir())
+    assert spans[1][0] < spans[0][1]  # the second started before the first ended
 
 
 def test_phi_table_equals_phi_csv(quick):
