@@ -25,6 +25,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--taps", help="taps to render: a:b (half-open), a:b:step or a list 3,5,9 (default all stored)")
     p.add_argument("--around-jumps", type=int, metavar="K",
                    help="place the container and pick the taps so that at least K recorded jumps are imaged")
+    p.add_argument("--min-taps", type=int, metavar="M",
+                   help="with --around-jumps: widen the tap range to at least M images")
     p.add_argument("--diameter-um", type=float, help="bead diameter D in um (default the preset's, 600)")
     p.add_argument("--voxel-um", type=parse_voxel, metavar="DZ,DY,DX",
                    help="voxel size in um, written as for tapjump track and convert (e.g. 24,12,12)")
@@ -83,7 +85,7 @@ def run(args) -> int:
             print(f"\rtapjump render: image {i}/{n}", end="", flush=True)
 
     out = render_sequence(source, args.out, params=params, window=window, taps=taps,
-                          around_jumps=args.around_jumps, format=args.format,
+                          around_jumps=args.around_jumps, min_taps=args.min_taps, format=args.format,
                           compression=None if args.compression == "none" else args.compression,
                           overwrite=not args.no_overwrite, progress=progress)
     import pandas as pd

@@ -1023,7 +1023,7 @@ def _jump_z_ok(j, params: RenderParams, window: Window) -> np.ndarray:
 
 
 def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, window: Window | None = None,
-                        max_taps: int | None = None, allowed_taps=None):
+                        max_taps: int | None = None, allowed_taps=None, min_taps: int | None = None):
     """Pick a container axis and a tap range holding at least ``k`` recorded jumps.
 
     Jumps (``d_D >= params.jump_threshold_D``) count when the bead after the
@@ -1045,6 +1045,10 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
         Refuse ranges longer than this.
     allowed_taps : sequence of int, optional
         Search only among these taps (e.g. ``--taps 0:500``).
+    min_taps : int, optional
+        Widen the chosen range (alternately later and earlier, among the
+        stored and allowed taps) to at least this many images, for sequences
+        long enough to measure cage motion between the jumps.
 
     Returns
     -------
@@ -1097,6 +1101,18 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
                              "or use a larger window / container")
     _, t0, t1, axis = best
     tap_list = [t for t in range(max(t0 - 1, int(source.taps[0])), t1 + 1) if t in stored]
+    if min_taps is not None and len(tap_list) < min_taps:
+        avail = sorted(stored)
+        lo_i, hi_i = avail.index(tap_list[0]), avail.index(tap_list[-1])
+        while hi_i - lo_i + 1 < min_taps and (lo_i > 0 or hi_i < len(avail) - 1):
+            if hi_i < len(avail) - 1:
+                hi_i += 1
+            if hi_i - lo_i + 1 < min_taps and lo_i > 0:
+                lo_i -= 1
+        tap_list = avail[lo_i:hi_i + 1]
+        if len(tap_list) < min_taps:
+            raise ParameterError(f"only {len(tap_list)} taps are stored (and allowed) around the chosen jumps, fewer "
+                                 f"than the {min_taps} asked for; ask for fewer taps")
     if max_taps is not None and len(tap_list) > max_taps:
         raise ParameterError(f"{k} jumps need {len(tap_list)} taps ({tap_list[0]}..{tap_list[-1]}), more than the "
                              f"{max_taps} allowed; ask for fewer jumps")
@@ -1177,7 +1193,7 @@ def parse_taps(spec: str, available) -> list[int]:
 
 
 def render_sequence(source, out, *, params: RenderParams, window: Window | None = None, taps=None,
-                    around_jumps: int | None = None, format: str = "tiff-folder",
+                    around_jumps: int | None = None, min_taps: int | None = None, format: str = "tiff-folder",
                     compression: str | None = None, overwrite: bool = True, progress=None) -> Path:
     """Render a tap sequence and its ground truth into one directory, atomically.
 
@@ -1198,6 +1214,9 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
         Place the container and choose the taps so that at least this many
         recorded jumps fall in the scored volume (searching within ``taps``
         when both are given).
+    min_taps : int, optional
+        With ``around_jumps``: image at least this many taps around the
+        chosen jumps (see :func:`choose_around_jumps`).
     format, compression, overwrite
         Passed to :func:`acquisition.writers.write_sequence` (``compression``
         defaults to None: uncompressed TIFFs, memory-mappable and fast).
@@ -1233,7 +1252,7 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     jumps_info = None
     if around_jumps is not None:
         axis, taps, window, njumps = choose_around_jumps(source, int(around_jumps), params, window,
-                                                         allowed_taps=taps)
+                                                         allowed_taps=taps, min_taps=min_taps)
         jumps_info = {"asked": int(around_jumps), "in_scored_volume": njumps}
         if params.container_diameter_um is not None and params.container_axis_yx_um is None:
             params = params.replace(container_axis_yx_um=axis)

@@ -122,6 +122,19 @@ def test_around_jumps_picks_taps_and_placement(tmp_path):
         choose_around_jumps(src, 9, p)
 
 
+def test_around_jumps_widened_to_min_taps(tmp_path):
+    run, N = _lattice_run(tmp_path)  # frames 0..29, jumps at taps 5, 12, 13, 20
+    p = RenderParams.preset("realistic")
+    src = load_positions(run)
+    axis, taps, win, n = choose_around_jumps(src, 2, p, min_taps=8)
+    # the shortest range is 11..13; widened alternately later and earlier to 8 contiguous taps
+    assert taps == list(range(9, 17)) and n >= 2
+    axis, taps, win, n = choose_around_jumps(src, 2, p, allowed_taps=range(0, 16), min_taps=8)
+    assert taps == list(range(8, 16))  # no later taps allowed: widened earlier only
+    with pytest.raises(Exception, match="fewer than the 40"):
+        choose_around_jumps(src, 2, p, min_taps=40)
+
+
 def test_cli_render_around_jumps(tmp_path):
     from simulation import _render_cli
 
