@@ -6,9 +6,12 @@ leaves its cage.  Per tap, each bead's displacement (after removing its
 layer's median drift) is compared with its layer's typical displacement (the
 mean over the layer, the largest displacements excluded so a jumper does not
 raise its own reference); a candidate must exceed ``jump_ratio`` times that
-mean and the absolute floor ``jump_min_D``.  The cage test compares the bead's
-Delaunay neighbours before and after the tap.  A candidate is a jump if its
-cage broke or it moved at least the shared jump threshold (0.25 D).
+mean and the absolute floor ``jump_min_D``, or have moved at least the shared
+jump threshold (0.25 D, DESIGN.md) whatever its layer did: near the free
+surface in early taps whole layers flow by 0.05-0.15 D per tap, and a bead that
+drops 0.3-0.45 D there is only 2-4 times its layer's mean.  The cage test
+compares the bead's Delaunay neighbours before and after the tap.  A candidate
+is a jump if its cage broke or it moved at least the shared threshold.
 """
 
 from __future__ import annotations
@@ -86,10 +89,11 @@ def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10
     st["ratio"] = st["d_res"] / st["layer_mean_d_um"]
     st["d_um"] = np.sqrt(st["dx_um"] ** 2 + st["dy_um"] ** 2 + st["dz_um"] ** 2)
     st["d_D"] = st["d_um"] / diameter_um
-    cand = st[(st["ratio"] > jump_ratio) & (st["d_res"] > jump_min_D * diameter_um)].copy()
+    relative = (st["ratio"] > jump_ratio) & (st["d_res"] > jump_min_D * diameter_um)
+    cand = st[relative | (st["d_D"] >= SHARED_JUMP_D)].copy()
     if cand.empty:
         return pd.DataFrame(columns=JUMP_COLUMNS), (f"no displacement above {jump_ratio:g} x its layer mean and "
-                                                    f"{jump_min_D:g} D")
+                                                    f"{jump_min_D:g} D, nor of {SHARED_JUMP_D:g} D or more")
     lost, gained = [], []
     frames = {t: f for t, f in traj.groupby("tap")}
     taps = np.sort(traj["tap"].unique())
