@@ -15,7 +15,7 @@ def _track(args) -> int:
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
-                      warm_start=not args.cold)
+                      warm_start=not args.cold, stride=args.stride)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
     if args.plot and len(res.positions):
         from .plots import overlay_slices
@@ -66,6 +66,9 @@ def register(sub) -> None:
     p.add_argument("--psf-um", type=_floats(2), metavar="SZ,SXY",
                    help="Gaussian PSF widths sigma_z,sigma_xy in µm (default: fitted on the first tap)")
     p.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
+    p.add_argument("--stride", type=int, default=1, metavar="S",
+                   help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
+                        "default 1)")
     p.add_argument("--csv", action="store_true", help="also write positions.csv")
     p.add_argument("--plot", action="store_true", help="draw the first tap's detections over its slices (detections.png)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

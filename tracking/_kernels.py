@@ -107,19 +107,58 @@ def _solve_damped(A, g, lam):
 
 
 @njit(cache=True)
-def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
-             free, inner_excl, v0, v1, p_out, cov_out, stats_out):
+def _ball_dark(z, y, x, j, centres, radii, sxy, sz, reach):
+    """Dark fraction of ball j at (z, y, x); ``reach`` (5 of the widest blur widths) short-cuts the far field.
+
+    Beyond R + reach the blurred ball's dark fraction is exactly 0 and inside
+    R - reach exactly 1, as in :func:`ball_profile`, so those cost a distance test only.
+    """
+    dzv = z - centres[j, 0]
+    d2 = dzv * dzv + (y - centres[j, 1]) ** 2 + (x - centres[j, 2]) ** 2
+    hi = radii[j] + reach
+    if d2 >= hi * hi:
+        return 0.0
+    lo = radii[j] - reach
+    if lo > 0.0 and d2 <= lo * lo:
+        return 1.0
+    r = math.sqrt(d2)
+    m, dm = ball_profile(r, radii[j], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
+    return m
+
+
+@njit(cache=True)
+def _neighbour_dark(z, y, x, k, centres, radii, nb_ptr, nb_idx, sxy, sz, reach, wall_dark, jj, ii):
+    """Model darkness at (z, y, x) of bead k's neighbours (and the wall's glass), bead k left out."""
+    pn = 0.0
+    if wall_dark.shape[0] > 0:
+        pn = wall_dark[jj, ii]
+    for q in range(nb_ptr[k], nb_ptr[k + 1]):
+        pn += _ball_dark(z, y, x, nb_idx[q], centres, radii, sxy, sz, reach)
+    return pn
+
+
+@njit(cache=True)
+def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+             free, inner_excl, v0, v1, stride, tol, p_out, cov_out, stats_out):
     """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4).
 
-    ``pall`` is the model's total dark fraction of all beads at their input
-    parameters; the neighbours' part is ``pall`` minus bead k's own input term.
-    ``free`` marks the parameters that are fitted (the others keep their input
-    values); voxels closer to the bead's axis than ``inner_excl`` times its
-    apparent radius in their slice are left out (the lower-layer cue of sections).
+    The neighbours' darkness comes from the CSR lists ``nb_ptr``/``nb_idx``
+    (beads whose blurred image reaches bead k's fit region) at their input
+    parameters, plus ``wall_dark`` (Y, X) when it is not empty.  ``free``
+    marks the parameters that are fitted (the others keep their input values);
+    voxels closer to the bead's axis than ``inner_excl`` times its apparent
+    radius in their slice are left out (the lower-layer cue of sections).
+    ``stride`` > 1 fits on every stride-th row and column only (the
+    uncertainties are those of that subset).  Gauss-Newton stops after
+    ``n_iter`` steps, or once a step's Newton decrement ``step' J'W J step``
+    falls below ``tol`` (in units of the residual variance: the step is then
+    far below the parameters' standard errors, and the last pass's Jacobian and
+    cost stand for the final point).
     """
     nz, ny, nx = image.shape
     oz, oy, ox = origin[0], origin[1], origin[2]
     dz, dy, dx = voxel[0], voxel[1], voxel[2]
+    reach = 5.0 * max(sxy, sz)
     p = np.empty(NPAR)
     p[0] = centres[k, 0]
     p[1] = centres[k, 1]
@@ -143,7 +182,8 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     j1 = 0
     i0 = 0
     i1 = 0
-    # neighbours' darkness (pall minus this bead's own input term) on a box with a margin, computed once
+    st = max(1, stride)
+    # neighbours' darkness on the voxels within the fit region (plus a margin), computed once; NaN elsewhere
     margin = 0.25 * roi_pad
     rb = p[3] + roi_pad + margin
     bk0 = max(0, int(math.floor((p[0] - rb - oz) / dz)))
@@ -152,14 +192,38 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     bj1 = min(ny, int(math.ceil((p[1] + rb - oy) / dy)) + 1)
     bi0 = max(0, int(math.floor((p[2] - rb - ox) / dx)))
     bi1 = min(nx, int(math.ceil((p[2] + rb - ox) / dx)) + 1)
-    nbuf = np.empty((max(bk1 - bk0, 0), max(bj1 - bj0, 0), max(bi1 - bi0, 0)))
+    nbuf = np.full((max(bk1 - bk0, 0), max(bj1 - bj0, 0), max(bi1 - bi0, 0)), np.nan)
+    rb2 = rb * rb
+    has_wall = wall_dark.shape[0] > 0
+    nnb = nb_ptr[k + 1] - nb_ptr[k]
+    row = np.empty(max(nnb, 1), np.int64)   # the neighbours whose blurred ball a row of voxels crosses
     for kk in range(bk0, bk1):
         z = oz + kk * dz
+        ddz = (z - p[0]) ** 2
         for jj in range(bj0, bj1):
+            if jj % st != 0:
+                continue
             y = oy + jj * dy
+            ddy = ddz + (y - p[1]) ** 2
+            if ddy > rb2:
+                continue
+            nrow = 0
+            for q in range(nb_ptr[k], nb_ptr[k + 1]):
+                j = nb_idx[q]
+                hi = radii[j] + reach
+                if (z - centres[j, 0]) ** 2 + (y - centres[j, 1]) ** 2 < hi * hi:
+                    row[nrow] = j
+                    nrow += 1
             for ii in range(bi0, bi1):
+                if ii % st != 0:
+                    continue
                 x = ox + ii * dx
-                nbuf[kk - bk0, jj - bj0, ii - bi0] = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
+                if ddy + (x - p[2]) ** 2 > rb2:
+                    continue
+                pn = wall_dark[jj, ii] if has_wall else 0.0
+                for q in range(nrow):
+                    pn += _ball_dark(z, y, x, row[q], centres, radii, sxy, sz, reach)
+                nbuf[kk - bk0, jj - bj0, ii - bi0] = pn
     it = 0
     converged = False
     while True:
@@ -171,6 +235,8 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
         j1 = min(ny, int(math.ceil((p[1] + rroi - oy) / dy)) + 1)
         i0 = max(0, int(math.floor((p[2] - rroi - ox) / dx)))
         i1 = min(nx, int(math.ceil((p[2] + rroi - ox) / dx)) + 1)
+        j0 = ((j0 + st - 1) // st) * st
+        i0 = ((i0 + st - 1) // st) * st
         JtJ[:, :] = 0.0
         Jtr[:] = 0.0
         cost = 0.0
@@ -180,15 +246,18 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
             z = oz + kk * dz
             dzv = z - p[0]
             tz = (z - zref) / R0
-            for jj in range(j0, j1):
+            for jj in range(j0, j1, st):
                 y = oy + jj * dy
                 dyv = y - p[1]
                 ty = (y - yref) / R0
-                for ii in range(i0, i1):
+                r2y = dzv * dzv + dyv * dyv
+                if r2y > r2max:
+                    continue
+                for ii in range(i0, i1, st):
                     x = ox + ii * dx
                     dxv = x - p[2]
                     tx = (x - xref) / R0
-                    r2 = dzv * dzv + dyv * dyv + dxv * dxv
+                    r2 = r2y + dxv * dxv
                     if r2 > r2max:
                         continue
                     if inner_excl > 0.0:
@@ -197,10 +266,12 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                             continue
                     r = math.sqrt(r2)
                     m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
+                    pn = np.nan
                     if bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1:
                         pn = nbuf[kk - bk0, jj - bj0, ii - bi0]
-                    else:
-                        pn = pall[kk, jj, ii] - _dark(z, y, x, k, centres, radii, sxy, sz)
+                    if pn != pn:
+                        pn = _neighbour_dark(z, y, x, k, centres, radii, nb_ptr, nb_idx, sxy, sz, reach,
+                                             wall_dark, jj, ii)
                     fluid = 1.0 - m - pn
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid
@@ -209,7 +280,19 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                     wgt = 1.0 / (v0 + v1 * (above if above > 0.0 else 0.0))
                     cost += wgt * res * res
                     nvox += 1
-                    # Jacobian of the model
+                    grad[4] = 1.0
+                    grad[5] = fluid
+                    grad[6] = fluid * tz
+                    grad[7] = fluid * ty
+                    grad[8] = fluid * tx
+                    if dm == 0.0:
+                        # deep inside or far outside the blurred edge: only the levels feel this voxel
+                        for u in range(4, NPAR):
+                            gw = grad[u] * wgt
+                            Jtr[u] += gw * res
+                            for w in range(u, NPAR):
+                                JtJ[u, w] += gw * grad[w]
+                        continue
                     if r > 1e-12:
                         ginv = -bz * dm / r
                         grad[0] = ginv * (-dzv)
@@ -220,11 +303,6 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
                         grad[1] = 0.0
                         grad[2] = 0.0
                     grad[3] = bz * dm
-                    grad[4] = 1.0
-                    grad[5] = fluid
-                    grad[6] = fluid * tz
-                    grad[7] = fluid * ty
-                    grad[8] = fluid * tx
                     for u in range(NPAR):
                         gw = grad[u] * wgt
                         Jtr[u] += gw * res
@@ -260,13 +338,23 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
         if smax > 0.25 * R0:
             for u in range(NPAR):
                 step[u] *= 0.25 * R0 / smax
+        # Newton decrement in units of the residual variance: step' J'WJ step / s^2
+        dec = 0.0
+        for u in range(NPAR):
+            acc = 0.0
+            for w in range(NPAR):
+                acc += JtJ[u, w] * step[w]
+            dec += step[u] * acc
+        s2_now = cost / max(nvox - NPAR, 1)
         for u in range(NPAR):
             p[u] += step[u]
         if p[3] < 0.3 * R0:
             p[3] = 0.3 * R0
+        it += 1
+        if tol > 0.0 and dec < tol * s2_now:
+            break  # the step is far below the standard errors: this pass's J and cost stand for the result
         if smax < 1e-3 * voxel[2]:
             converged = True  # one more pass refreshes J and the cost at the final point
-        it += 1
     for u in range(NPAR):
         p_out[u] = p[u]
     # covariance: residual variance times (J^T J)^-1
@@ -297,22 +385,26 @@ def _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad
     stats_out[0] = cost
     stats_out[1] = nvox
     stats_out[2] = s2
-    stats_out[3] = (k1 - k0) * (j1 - j0) * (i1 - i0)
+    stats_out[3] = it
 
 
 @njit(cache=True, parallel=True)
-def fit_beads(image, pall, origin, voxel, centres, radii, ab, active, sxy, sz, roi_pad, n_iter,
-              free, inner_excl, v0, v1, p_out, cov_out, stats_out):
+def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
+              free, inner_excl, v0, v1, stride, tol, p_out, cov_out, stats_out):
     """Jacobi sweep: fit every active bead with all others frozen at their input values.
 
-    Each bead reads only the input arrays and writes only its own output row, so
-    the result does not depend on the number of threads.
+    ``nb_ptr``/``nb_idx`` (CSR) list for each bead the beads whose blurred
+    image can reach its fit region; ``wall_dark`` (Y, X) is the container
+    glass's darkness, or an empty (0, 0) array.  ``stats_out`` rows are (cost,
+    voxels, residual variance, Gauss-Newton steps).  Each bead reads only the
+    input arrays and writes only its own output row, so the result does not
+    depend on the number of threads.
     """
     n = centres.shape[0]
     for k in prange(n):
         if active[k]:
-            _fit_one(image, pall, origin, voxel, k, centres, radii, ab, sxy, sz, roi_pad, n_iter,
-                     free, inner_excl, v0, v1, p_out[k], cov_out[k], stats_out[k])
+            _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad,
+                     n_iter, free, inner_excl, v0, v1, stride, tol, p_out[k], cov_out[k], stats_out[k])
         else:
             p_out[k, 0] = centres[k, 0]
             p_out[k, 1] = centres[k, 1]

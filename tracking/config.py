@@ -67,6 +67,12 @@ class TrackConfig:
         Largest rigid stage shift between taps looked for by the registration,
         in D along each axis (a bound keeps an ordered packing from registering
         one bead spacing off; raise it if the stage really moves that far).
+    stride : int
+        The 3D refinement (and the PSF fit) uses every ``stride``-th row and
+        column of the image: about ``stride**2`` times fewer voxels, centre
+        errors and the reported uncertainties about ``stride`` times larger.
+        1 (default) uses every voxel; 2-3 suit finely sampled stacks (beads of
+        40 px and more) where speed matters more than the last factor in accuracy.
     """
 
     diameter_um: float | None = None
@@ -85,6 +91,7 @@ class TrackConfig:
     cage_min_change: int = 2
     workers: int = 1
     max_shift_D: float = 0.5
+    stride: int = 1
 
     def __post_init__(self):
         def positive(name, allow_none=False):
@@ -97,7 +104,7 @@ class TrackConfig:
         positive("diameter_um", allow_none=True)
         for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
             positive(name)
-        for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers"):
+        for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers", "stride"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ParameterError(f"{name}={v!r} must be an integer >= 1")

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage as ndi
 
-__all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads"]
+__all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads",
+           "bin_factors", "block_mean"]
 
 
 @dataclass
@@ -209,7 +210,33 @@ def find_floor(norm, inside=None, *, voxel_um, origin_um, fluid_fraction: float 
     return float(origin_um[0] + voxel_um[0] * (k - 0.5))
 
 
-def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_fraction: float = 0.35):
+def bin_factors(radius_um: float, voxel_um, px_per_r: float = 8.0) -> tuple[int, ...]:
+    """Block sizes per axis that leave about ``px_per_r`` voxels per bead radius (at least 1).
+
+    Seeding and the warm taps' search for unexplained darkness need beads of
+    ~8 voxels radius, not the 25 of a finely sampled stack: a 3 x 3 lateral block
+    cuts their cost ~9-fold, and stage 2 and the refinement work at full resolution.
+    """
+    return tuple(int(max(1, math.floor(radius_um / (float(v) * px_per_r)))) for v in voxel_um)
+
+
+def block_mean(arr, factors):
+    """Mean over blocks of ``factors`` voxels; the far faces are padded by edge values (no false darkness)."""
+    a = np.asarray(arr)
+    f = tuple(int(b) for b in factors)[-a.ndim:]
+    if all(b == 1 for b in f):
+        return a
+    pad = [(0, (-n) % b) for n, b in zip(a.shape, f)]
+    if any(p[1] for p in pad):
+        a = np.pad(a, pad, mode="edge")
+    shape = []
+    for n, b in zip(a.shape, f):
+        shape += [n // b, b]
+    return a.reshape(shape).mean(axis=tuple(range(1, 2 * a.ndim, 2)), dtype=np.float32)
+
+
+def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_fraction: float = 0.35,
+               px_per_r: float | None = 8.0):
     """Seed bead centres at the maxima of the distance transform of the dark mask.
 
     Parameters
@@ -224,6 +251,10 @@ def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_
         Container interior; dark glass outside is not a bead.
     min_fraction : float
         Smallest distance-transform peak kept, in units of R.
+    px_per_r : float or None
+        Seed on block means with about this many voxels per radius
+        (:func:`bin_factors`; seeds are then good to a block, which stage 2
+        and the refinement remove); None seeds at full resolution.
 
     Returns
     -------
@@ -235,6 +266,16 @@ def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_
     two_d = norm.ndim == 2
     vox = np.asarray(voxel_um, float)[-norm.ndim:]
     org = np.asarray(origin_um, float)[-norm.ndim:]
+    if px_per_r is not None:
+        f = bin_factors(radius_um, vox, px_per_r)
+        if any(b > 1 for b in f):
+            fa = np.asarray(f, float)
+            if inside is not None:
+                fi = f[-2:]
+                inside = block_mean(np.asarray(inside, np.float32), fi) > 0.999
+            norm = block_mean(norm, f)
+            org = org + 0.5 * (fa - 1.0) * vox
+            vox = vox * fa
     # threshold a lightly smoothed image (sigma 0.1 R): at low SNR single voxels speckle the dark mask
     # with holes, and the distance transform of a speckled bead never reaches min_fraction R
     smooth = ndi.gaussian_filter(np.asarray(norm, np.float32), sigma=tuple(0.1 * radius_um / vox), truncate=3.0)

@@ -36,6 +36,7 @@ class SceneInfo:
     z_floor_um: float | None = None
     psf_sigma_um: tuple[float, float] = (0.0, 0.0)
     noise: tuple[float, float] | None = None   # voxel variance v0 + v1 (I - dark), ADU^2
+    ghosts: list = field(default_factory=list)  # unexplained regions that fitted no bead: (centroid um, volume um^3)
 
 
 @dataclass
@@ -86,12 +87,16 @@ def _table(res, centres, radii, n_slices, lo, hi):
     return df
 
 
-def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(None, None), n_beads: int = 8):
+def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(None, None), n_beads: int = 8,
+                 stride: int = 1):
     """Fit the Gaussian PSF widths (sigma_z, sigma_xy) in µm on the best-visible beads of one stack.
 
     Minimises the summed weighted residual (fixed noise model, so the costs
-    compare) of the beads' refinements over the two widths (Nelder-Mead in log
-    space); each evaluation refits centres, radii and levels.
+    compare) of the beads' refinements over the two widths (a quadratic model
+    on a shrinking 3 x 3 design in log space); each evaluation refits centres,
+    radii and levels, iterated to convergence (``tol=0``: an early stop would
+    add noise to the costs the design compares).  ``stride`` is passed to
+    :func:`~tracking.refine.refine_stack`.
     """
     c, r = np.asarray(centres, float), np.asarray(radii, float)
     dz, dy, dx = voxel_um
@@ -119,7 +124,7 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
         # stage-2 guesses (stale neighbours bias the widths upwards, ~10 %)
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
-                           n_sweeps=2, n_iter=4, noise=noise, roi_pad_um=pad)
+                           n_sweeps=2, n_iter=4, noise=noise, roi_pad_um=pad, stride=stride, tol=0.0)
         ok = np.isfinite(res.centres).all(axis=1) & np.isfinite(res.radii) & np.isfinite(res.levels).all(axis=1)
         lv0 = np.median(res.levels[ok], axis=0) if ok.any() else res.levels[0]
         return (np.where(ok[:, None], res.centres, c), np.where(ok, res.radii, r),
@@ -128,7 +133,8 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     def cost(logs, cc, rr, lv, pad):
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
         res = refine_stack(image, cc, rr, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
-                           n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active, levels=lv)
+                           n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active, levels=lv,
+                           stride=stride, tol=0.0)
         return float(np.nansum((res.rms**2 * res.nvox)[active]))
 
     # Quadratic model of the cost in (log sigma_z, log sigma_xy) on a 3 x 3 design, stepped to its minimum;
@@ -278,11 +284,13 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                                                  sigma_z_um=sz0, pad_um=3 * sxy0)
         lap("heights")
         if psf is None:
-            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise)
+            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
+                               stride=config.stride)
         scene.psf_sigma_um = tuple(psf)
         lap("psf")
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
-                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall)
+                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall,
+                           stride=config.stride)
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         lap("refine")
@@ -294,7 +302,8 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
-    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall)
+    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall,
+              stride=config.stride)
     res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
     lap("warm_refine")
@@ -327,10 +336,10 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     res = _subset(res, ok)
     n_slices = n_slices[ok]
     # unexplained dark matter: dark in the image, not dark in the model of the kept beads
-    P = model_image(img.shape, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
-                    wall=wall)
-    seeds = _unexplained_seeds(norm, P, inside, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-                               min_fraction=config.min_visible)
+    seeds, owner, regions, seen = _unexplained_seeds(
+        norm, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
+        psf_sigma_um=psf, wall=wall, min_fraction=config.min_visible, ghosts=scene.ghosts)
+    scene.ghosts = list(seen)
     lap("unexplained")
     n_new = len(seeds)
     if n_new:
@@ -350,6 +359,11 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         res_new = refine_stack(img, centres, radii, n_sweeps=1, active=focus, levels=levels, **kw)
         n_refit += n_new
         keep = ~focus | _plausible(res_new, radius_um, lo, hi)
+        # a region none of whose seeds fitted as a bead is remembered, and skipped while it stays the same
+        fitted = keep[len(res.centres):]
+        for g, reg in enumerate(regions):
+            if not fitted[owner == g].any():
+                scene.ghosts.append(reg)
         centres = np.where(focus[:, None], res_new.centres, centres)[keep]
         radii = np.where(focus, res_new.radii, radii)[keep]
         levels = np.where(focus[:, None], res_new.levels, levels)[keep]
@@ -409,48 +423,89 @@ def _prev_levels(prev):
     return prev[cols].to_numpy(float) if all(c in prev for c in cols) else None
 
 
-def _unexplained_seeds(norm, P, inside, *, voxel_um, origin_um, radius_um, min_fraction):
-    """Seeds in dark regions the model does not explain.
+def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, radius_um, psf_sigma_um, wall,
+                       min_fraction, ghosts=()):
+    """Seeds in dark regions the model of the kept beads does not explain.
 
-    Each connected unexplained region is seeded on its own bounding box (plus a
-    bead's margin), so a warm tap with a few jumps never pays for a
-    distance transform of the whole stack.
+    The search runs on block means (:func:`~tracking.detect.bin_factors`, ~8
+    voxels per radius); each connected unexplained region is then seeded at full
+    resolution on its own bounding box (plus a bead's margin), so a warm tap
+    with a few jumps never pays for a distance transform of the whole stack.
+    ``ghosts`` are regions whose seeds did not fit as beads on an earlier tap
+    (slivers of beads cut by a face, not tracked): a region at the same place
+    with the same volume (within 10 % and 2 % of a bead) is skipped, because
+    the image there did not change.
+
+    Returns
+    -------
+    seeds : ndarray (K, 3)
+        (z, y, x) in micrometres.
+    region : ndarray (K,) of int
+        Index into ``regions`` of each seed's region.
+    regions : list of (centroid (3,), volume um^3)
+        The regions seeded this tap.
+    seen : list of (centroid, volume)
+        The ghosts found again, unchanged (to carry to the next tap).
     """
     from scipy import ndimage as ndi
-
-    U = (norm < 0.5) & (P < 0.1)
-    if inside is not None:
-        U &= inside[None]
-    U = ndi.binary_opening(U, iterations=2)
-    bead_vox = (4 / 3) * math.pi * radius_um**3 / float(np.prod(voxel_um))
-    if U.sum() < 0.05 * bead_vox:
-        return np.zeros((0, 3))
-    lab, n = ndi.label(U)
-    sizes = np.bincount(lab.ravel(), minlength=n + 1)
-    pad = np.ceil(1.2 * radius_um / np.asarray(voxel_um)).astype(int)
-    found = []
-    for k, sl in enumerate(ndi.find_objects(lab), start=1):
-        if sl is None or sizes[k] < 0.05 * bead_vox:
-            continue
-        k0 = np.maximum([s.start for s in sl] - pad, 0)
-        k1 = np.minimum([s.stop for s in sl] + pad, norm.shape)
-        box = tuple(slice(a, b) for a, b in zip(k0, k1))
-        sub = np.where(P[box] < 0.5, norm[box], 1.0).astype(np.float32)
-        org = tuple(o + i * v for o, i, v in zip(origin_um, k0, voxel_um))
-        seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=org, radius_um=radius_um,
-                              inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
-        found.extend(seeds)
-    if not found:
-        return np.zeros((0, 3))
-    found = np.array(found)
-    # regions seeded twice (overlapping boxes) give the same bead twice: keep one
     from scipy.spatial import cKDTree
 
+    from .detect import bin_factors, block_mean
+
+    vox = np.asarray(voxel_um, float)
+    org = np.asarray(origin_um, float)
+    f = np.asarray(bin_factors(radius_um, vox), int)
+    vb, ob = vox * f, org + 0.5 * (f - 1) * vox
+    nb = block_mean(norm, f)
+    Pb = model_image(nb.shape, centres, radii, voxel_um=tuple(vb), origin_um=tuple(ob), psf_sigma_um=psf_sigma_um,
+                     wall=wall)
+    U = (nb < 0.5) & (Pb < 0.1)
+    if inside is not None:
+        U &= (block_mean(np.asarray(inside, np.float32), f[1:]) > 0.999)[None]
+    U = ndi.binary_opening(U, iterations=1)
+    bead_um3 = (4 / 3) * math.pi * radius_um**3
+    vb3 = float(np.prod(vb))
+    empty = (np.zeros((0, 3)), np.zeros(0, int), [], [])
+    if U.sum() * vb3 < 0.05 * bead_um3:
+        return empty
+    lab, n = ndi.label(U)
+    sizes = np.bincount(lab.ravel(), minlength=n + 1) * vb3
+    pad = np.ceil(1.2 * radius_um / vox).astype(int)
+    gc = np.array([g[0] for g in ghosts]).reshape(-1, 3)
+    gtree = cKDTree(gc) if len(gc) else None
+    found, owner, regions, seen = [], [], [], []
+    coms = ndi.center_of_mass(U, lab, np.arange(1, n + 1)) if n else []
+    for k, sl in enumerate(ndi.find_objects(lab), start=1):
+        if sl is None or sizes[k] < 0.05 * bead_um3:
+            continue
+        centroid = np.asarray(coms[k - 1]) * vb + ob
+        if gtree is not None:
+            hits = gtree.query_ball_point(centroid, 0.25 * radius_um)
+            same = [h for h in hits if abs(sizes[k] - ghosts[h][1]) < 0.1 * ghosts[h][1] + 0.02 * bead_um3]
+            if same:
+                seen.append((centroid, float(sizes[k])))
+                continue
+        k0 = np.maximum(np.array([s.start for s in sl]) * f - pad, 0)
+        k1 = np.minimum(np.array([s.stop for s in sl]) * f + pad, norm.shape)
+        box = tuple(slice(a, b) for a, b in zip(k0, k1))
+        o_box = tuple(org + k0 * vox)
+        Pbox = model_image(tuple(k1 - k0), centres, radii, voxel_um=voxel_um, origin_um=o_box,
+                           psf_sigma_um=psf_sigma_um, wall=wall)
+        sub = np.where(Pbox < 0.5, norm[box], 1.0).astype(np.float32)
+        seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=o_box, radius_um=radius_um,
+                              inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
+        regions.append((centroid, float(sizes[k])))
+        found.extend(seeds)
+        owner.extend([len(regions) - 1] * len(seeds))
+    if not found:
+        return np.zeros((0, 3)), np.zeros(0, int), regions, seen
+    found, owner = np.array(found), np.array(owner)
+    # regions seeded twice (overlapping boxes) give the same bead twice: keep one
     keep = np.ones(len(found), bool)
     for i, j in sorted(cKDTree(found).query_pairs(0.8 * radius_um)):
         if keep[i] and keep[j]:
             keep[j] = False
-    return found[keep]
+    return found[keep], owner[keep], regions, seen
 
 
 def _subset(res, keep):

@@ -177,25 +177,10 @@ def _fit_noise(lv, rs, factor):
     return v0, v1
 
 
-def _relevant(centres, radii, active, reach):
-    """Beads that are active or close enough to an active one to shade its fit region."""
-    if active.all():
-        return np.ones(len(centres), bool)
-    from scipy.spatial import cKDTree
-
-    rel = active.copy()
-    if active.any():
-        tree = cKDTree(centres)
-        rmax = float(radii.max())
-        for hits in tree.query_ball_point(centres[active], 2 * rmax + reach):
-            rel[hits] = True
-    return rel
-
-
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
                  active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
-                 inner_exclusion: float = 0.0) -> RefineResult:
+                 inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -236,6 +221,15 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         Which of (z, y, x, R, a, b0, bz, by, bx) are fitted; overrides ``fit_radius``.
     inner_exclusion : float
         Leave out the voxels inside this fraction of each bead's apparent radius.
+    stride : int
+        Fit on every ``stride``-th row and column of the image only (about
+        ``stride**2`` times fewer voxels; the errors and the reported
+        uncertainties grow by about ``stride``).  1 uses every voxel.
+    tol : float
+        A bead's Gauss-Newton iterations stop once a step's Newton decrement
+        (the step's squared length in units of its covariance) falls below
+        ``tol``: the step is then about ``sqrt(tol)`` standard errors or less.
+        0 iterates to ``n_iter`` or a 1e-3-voxel step.
 
     Returns
     -------
@@ -265,16 +259,19 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         free = np.ones(K.NPAR, np.bool_)
         free[3] = bool(fit_radius)
     free = np.ascontiguousarray(free, np.bool_)
-    wall_dark = None if wall is None else wall_darkness(img.shape[1:], origin[1:], voxel[1:], wall, sxy)
+    if int(stride) < 1:
+        raise ValueError(f"stride must be a positive integer, not {stride}")
+    wall_dark = (np.zeros((0, 0)) if wall is None else
+                 np.ascontiguousarray(wall_darkness(img.shape[1:], origin[1:], voxel[1:], wall, sxy), np.float64))
     blur_reach = 5.0 * max(sxy, sz)
+    # a neighbour enters bead k's model when its blurred image can reach k's fit region, with room for k to move
+    # half a radius during its iterations (farther and the fit is not a refinement any more)
+    rmax = float(radii.max()) if n else 0.0
+    slack = 0.5 * rmax
     for sweep in range(max(1, n_sweeps)):
-        pall = np.zeros(img.shape, np.float64) if wall_dark is None else np.repeat(wall_dark[None], img.shape[0], 0)
-        # only beads whose blurred image can reach an active bead's fit region enter the model image
-        rel = _relevant(centres, radii, act, pad + blur_reach)
-        K.render_model(np.asarray(img.shape, np.int64), origin, voxel, np.ascontiguousarray(centres[rel]),
-                       np.ascontiguousarray(radii[rel]), sxy, sz, blur_reach, pall)
-        K.fit_beads(img, pall, origin, voxel, centres, radii, lv, act, sxy, sz, pad, n_iter, free,
-                    float(inner_exclusion), v0, v1, p, cov, stats)
+        nb_ptr, nb_idx = neighbour_lists(centres, radii, 0.5 * (1.25 * pad + blur_reach + slack))
+        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, act, nb_ptr, nb_idx, sxy, sz, pad, n_iter,
+                    free, float(inner_exclusion), v0, v1, int(stride), float(tol), p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])

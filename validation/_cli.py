@@ -40,7 +40,7 @@ def _validate(args) -> int:
 
     from .validate import markdown_table, validate
 
-    cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers)
+    cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride)
     res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
     print(markdown_table(res.summary()))
     print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")
@@ -72,6 +72,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--out", help="output folder (default SEQ-validate beside it)")
     v.add_argument("--psf-um", type=_pair, metavar="SZ,SXY", help="PSF widths in um (default: fitted)")
     v.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
+    v.add_argument("--stride", type=int, default=1, metavar="S",
+                   help="refine on every S-th row and column (~S^2 faster refinement; default 1)")
     v.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     v.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_validate)

@@ -49,9 +49,9 @@ __all__ = ["BenchTrackConfig", "SCENES", "SETTINGS", "trackpy_baseline", "run_tr
 #: scene name -> (render preset, image shape (Z, Y, X) in voxels, render overrides, tracker settings swept)
 SCENES = {
     "realistic": ("realistic", (100, 256, 256), {},
-                  ("default", "psf given", "cold", "warm sweeps 2", "fast, psf given")),
-    "lowsnr": ("lowsnr", (100, 256, 256), {}, ("default", "psf given", "cold", "warm sweeps 2", "fast, psf given")),
-    "large": ("realistic", (240, 500, 500), {}, ("default", "fast, psf given", "psf given", "cold")),
+                  ("default", "psf given", "stride 2", "fast", "fast, psf given")),
+    "lowsnr": ("lowsnr", (100, 256, 256), {}, ("default", "psf given", "stride 2", "fast", "fast, psf given")),
+    "large": ("realistic", (240, 500, 500), {}, ("default", "psf given", "fast", "fast, psf given")),
     # CI-sized: coarse voxels (D = 25 px laterally) on a small window
     "quick": ("realistic", (32, 80, 80), {"voxel_um": [48.0, 24.0, 24.0]}, ("default", "fast, psf given")),
 }
@@ -61,9 +61,11 @@ SETTINGS = {
     "default": {},
     "psf given": {"psf_sigma_um": "psf"},
     "cold": {"warm_start": False},
-    "fast": {"n_sweeps": 1, "n_iter": 4},
-    "fast, psf given": {"n_sweeps": 1, "n_iter": 4, "psf_sigma_um": "psf"},
-    "warm sweeps 2": {"warm_sweeps": 2},
+    "stride 2": {"stride": 2},
+    # every 3rd row and column, one warm sweep: ~10x fewer voxel evaluations, errors ~3x the default's
+    "fast": {"stride": 3, "warm_sweeps": 1, "n_sweeps": 2},
+    "fast, psf given": {"stride": 3, "warm_sweeps": 1, "n_sweeps": 2, "psf_sigma_um": "psf"},
+    "one warm sweep": {"warm_sweeps": 1},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
 
@@ -673,7 +675,7 @@ def plot_pareto(table, path) -> Path:
     from acquisition._atomic import atomic_path
 
     markers = {"tapjump default": "o", "tapjump psf given": "s", "tapjump cold": "v", "tapjump fast": "^",
-               "tapjump warm sweeps 2": "<",
+               "tapjump one warm sweep": "<", "tapjump stride 2": ">",
                "tapjump fast, psf given": "D", "tapjump accurate": "P", "trackpy issue": "x", "trackpy tuned": "X"}
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     for k, (scene, g) in enumerate(table.groupby("scene", sort=False)):
