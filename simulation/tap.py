@@ -10,20 +10,22 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
 * **Redeposition** (nonsequential): every sphere is *mobile* after the
   dilation.  In each *sweep* every mobile sphere, visited bottom to top (cell
   layers of side ~2.1 R, which orders by height to within a cell), moves once
-  by ``s v*`` where v* = argmin |v - g|^2 subject to n_k . v >= 0 for its
-  contacts (free fall, rolling on one sphere, rolling in the groove of two;
-  |v*| is the fraction of gravity along the allowed direction, so a sphere
-  rolls more slowly on a shallow slope than it falls).  The move is cut at the
-  first new contact (analytic, straight segment), then re-projected onto the
-  contacts to remove the second-order penetration of rolling.  A sphere with
-  v* = 0 (floor, or the vertical inside the cone of its contact normals) is
-  supported and skipped until a neighbour moves.  The tap ends when a sweep
-  moves nobody, or at the sweep cap (``capped`` in phi.csv).  So all spheres
-  settle together in steps of at most s; none goes all the way down first.
+  by ``s v*/|v*|`` where v* = argmin |v - g|^2 subject to n_k . v >= 0 for
+  its contacts (free fall, rolling on one sphere, rolling in the groove of
+  two): constant speed, so a sphere rolls down a shallow slope as fast as it
+  falls (moving by s v* instead gave about a third fewer jumps, mostly at the
+  surface: N = 1024, 16 R floor, s = 0.02 R, 1000 taps, seeds 0-1: 113 and
+  170 vs 196 and 222).  The move is cut at the first new contact (analytic,
+  straight segment), then re-projected onto the contacts to remove the
+  second-order penetration of rolling.  A sphere with v* = 0 (floor, or the
+  vertical inside the cone of its contact normals) is supported and skipped
+  until a neighbour moves.  The tap ends when a sweep moves nobody, or at the
+  sweep cap (``capped`` in phi.csv).  So all spheres settle together in steps
+  of at most s; none goes all the way down first.
 * Optional **noise** (Mehta-Barker-style stochastic moves): the move
-  s v* is perturbed by a random vector uniform in a ball of radius
-  ``noise * s |v*|``; a perturbed move that would go up or into a contact falls
-  back to s v*.  Random numbers come from a counter-based hash of
+  s v*/|v*| is perturbed by a random vector uniform in a ball of radius
+  ``noise * s``; a perturbed move that would go up or into a contact falls
+  back to s v*/|v*|.  Random numbers come from a counter-based hash of
   (seed, tap, sweep, sphere), so runs are bit-identical whatever the threads
   or resume point.
 * **Jump inhibition** (the PRL's rule): if a sphere's net displacement
@@ -74,6 +76,20 @@ sample-to-sample scatter of one run.)  Choices and reasons:
 * The jump count is left where the model puts it: ~350-450 in the first 250
   taps, several times the PRL's "about 100 in 10^4 taps".  No constant was
   tuned to reach 100.
+
+Measured behaviour of these choices (Dec 2026, the 2-core machine):
+
+* noise = 0 makes the tap a deterministic map, and the packing becomes its
+  fixed point after 2000-4000 taps at N = 4096 (median per-tap displacement
+  exactly 0, mean ~5e-5 D from a few surface spheres).  It is not jamming:
+  the frozen packing of the full seed-0 run (tap 10000), tapped with exact
+  height order, with s = 0.01 R or with noise 0.01, moves 0.002-0.006 D per
+  tap at once and loosens.  Skipping stable spheres plays no part (disabling it gives
+  bit-identical taps); tolerances 10^4 times tighter give 1e-4 D.
+* The jump count is not converged in s: N = 1024, 16 R floor, 1000 taps, 4
+  seeds: 197 +- 22 (s = 0.02 R), 320 +- 48 (0.01), 385 +- 53 (0.005), 506 +- 71
+  (0.0025, 2 seeds); 62 % of the full run's jumps start within 6 R of the
+  free surface, 0.5 % near the floor.
 """
 
 from __future__ import annotations
@@ -300,8 +316,10 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
         displacement above 0.2/0.25/0.35 D with dz < 0, anywhere),
         jumps_025_bulk (those whose pre-tap centre was in the bulk slab),
         sweeps, capped, min_gap_R, min_z_R (lowest centre above z = 1),
-        unsupported (spheres left with v* != 0: only inhibited spheres frozen in
-        mid-fall can be, so 0 without inhibition),
+        unsupported (spheres left with v* != 0: inhibited spheres frozen in
+        mid-fall, and, in 0.2-0.5 % of taps without inhibition, one sphere at a
+        marginal 3-contact position whose every move was undone, see n_undone;
+        such a sphere moves < 0.014 D in the next tap),
         n_inhibited, n_undone, h_surface_R, bulk_lo_R, bulk_hi_R, mean_dz_D.
         ``jumps``: the events above the lowest threshold.
     """
