@@ -516,9 +516,13 @@ def _subset(res, keep):
 
 
 def _plausible(res, radius_um, lo, hi):
-    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume."""
+    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume, and
+    located to better than 0.1 R (a dark blob of noise in an empty stack fits with a centre uncertainty of
+    ~0.7 R; a bead at SNR 1.2 is located to ~0.006 R)."""
     c, r = res.centres, res.radii
     finite = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (res.nvox > 0)
     ok_r = (r > 0.75 * radius_um) & (r < 1.25 * radius_um)
     near = np.all((c > lo - 0.5 * radius_um) & (c < hi + 0.5 * radius_um), axis=1)
-    return finite & ok_r & near
+    with np.errstate(invalid="ignore"):
+        located = np.nan_to_num(res.sigma[:, :3], nan=np.inf).max(axis=1) < 0.1 * radius_um
+    return finite & ok_r & near & located

@@ -97,7 +97,7 @@ def _initial_levels(image, centres, radii, origin, voxel):
     return levels
 
 
-def image_noise(image, dark=None, *, max_slabs: int = 12) -> tuple[float, float]:
+def image_noise(image, dark=None, *, max_slabs: int = 4) -> tuple[float, float]:
     """Voxel noise variance ``v0 + v1 (I - dark)`` (ADU^2) measured on the image itself.
 
     The residual of each voxel against the mean of its 2 (sections: 4) or 6
@@ -129,9 +129,12 @@ def image_noise(image, dark=None, *, max_slabs: int = 12) -> tuple[float, float]
         parts = [_noise_samples(img[a:a + 7].astype(np.float64), dark[a:a + 7], contrast) for a in starts]
         lv = np.concatenate([p[0] for p in parts])
         rs = np.concatenate([p[1] for p in parts])
-        return _fit_noise(lv, rs, parts[0][2])
-    lv, rs, factor = _noise_samples(img.astype(np.float64), dark, contrast)
-    return _fit_noise(lv, rs, factor)
+        v0, v1 = _fit_noise(lv, rs, parts[0][2])
+    else:
+        lv, rs, factor = _noise_samples(img.astype(np.float64), dark, contrast)
+        v0, v1 = _fit_noise(lv, rs, factor)
+    # a noiseless (model) image still needs finite weights: a floor far below any real noise
+    return max(v0, (1e-6 * contrast) ** 2), v1
 
 
 def _noise_samples(img, dark, contrast):
@@ -146,12 +149,15 @@ def _noise_samples(img, dark, contrast):
               + img[1:-1, 1:-1, :-2] + img[1:-1, 1:-1, 2:]) / 6.0
         factor, dk = 7.0 / 6.0, dark[1:-1, None, None]
     res = core - nb
-    level = nb - dk
     # flat: the smoothed image barely changes there (no bead edge); judged against the image's contrast,
     # not against the noise, so that noisy fluid and quiet bead interiors are both kept
     from scipy.ndimage import gaussian_filter
 
     sm = gaussian_filter(img, 1.5)
+    # the level of a voxel is read from the smoothed image, not from the neighbour mean: binning on the
+    # neighbour mean conditions on half of the residual and removed its 1/6 share of the variance (v1 came
+    # out 15-20 % low on a known Poisson-Gaussian image)
+    level = (sm[:, 1:-1, 1:-1] if nz < 3 else sm[1:-1, 1:-1, 1:-1]) - dk
     grad = np.sqrt(sum(g**2 for g in (np.gradient(sm, axis=(1, 2)) if nz < 3 else np.gradient(sm))))
     flat_all = grad < 0.03 * contrast
     flat = flat_all[:, 1:-1, 1:-1] if nz < 3 else flat_all[1:-1, 1:-1, 1:-1]
@@ -161,20 +167,29 @@ def _noise_samples(img, dark, contrast):
 
 
 def _fit_noise(lv, rs, factor):
-    edges = np.unique(np.percentile(lv, np.linspace(0, 100, 11)))
-    xs, ys = [], []
+    # bins equally spaced in level (a packing's flat voxels are two clusters, bead interiors and fluid:
+    # percentile bins put one bin across the whole gap between them)
+    edges = np.unique(np.linspace(*np.percentile(lv, [0.5, 99.5]), 13))
+    xs, ys, ns = [], [], []
     for lo_, hi_ in zip(edges[:-1], edges[1:]):
         sel = (lv >= lo_) & (lv <= hi_)
         if sel.sum() > 50:
             mad = np.median(np.abs(rs[sel] - np.median(rs[sel])))
             xs.append(float(np.median(lv[sel])))
             ys.append(float((1.4826 * mad) ** 2 / factor))
+            ns.append(float(sel.sum()))
     if len(xs) < 2:
         return max(ys[0] if ys else 1.0, 1e-12), 0.0
-    v1, v0 = np.polyfit(xs, ys, 1)
-    v1 = max(float(v1), 0.0)
-    v0 = max(float(np.median(np.array(ys) - v1 * np.array(xs))), 1e-6 * max(ys))
-    return v0, v1
+    # each bin's variance estimate has a standard error ~ itself / sqrt(its voxels)
+    v1, v0 = np.polyfit(xs, ys, 1, w=np.sqrt(ns) / np.maximum(np.array(ys), 1e-12))
+    if v1 < 0:
+        v1, v0 = 0.0, float(np.median(ys))
+    span = max(xs) - min(xs)
+    if span > 0 and xs[0] < 0.1 * span:
+        # the lowest bin is the bead interiors, at the dark level the fits will find; a dark reference a few
+        # ADU below it (a low percentile of a noisy image) would otherwise shift v0 by v1 times that offset
+        v0 = v0 + v1 * xs[0]
+    return max(float(v0), 1e-6 * max(ys)), float(v1)
 
 
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),

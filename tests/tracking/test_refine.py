@@ -95,3 +95,20 @@ def test_beads_touching_the_container_wall_are_not_pulled_by_it():
     assert np.abs(good.centres - c).max() < 0.01
     assert np.abs(bad.centres - c).max() > 0.5   # the unmodelled glass biases the centre
     assert wall_darkness((3, 3), (0, 0), (1, 1), ((0.0, 0.0), 100.0), 1.0).max() < 1e-6
+
+
+@pytest.mark.parametrize("nz", [20, 60])  # whole stack, and sampled slabs (nz > 7 * max_slabs)
+def test_image_noise_recovers_a_known_signal_dependent_noise(nz):
+    from tracking.refine import image_noise
+
+    rng = np.random.default_rng(5)
+    c = _cluster(rng)
+    c[:, 0] = np.clip(c[:, 0], 300, nz * VOX[0] - 300)
+    P = model_image((nz, 130, 170), c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF)
+    f = np.clip(1 - P, 0, 1)
+    v0, v1 = 9.0, 2.0
+    img = 100.0 + 400.0 * f
+    img = img + rng.normal(0, 1, img.shape) * np.sqrt(v0 + v1 * (img - 100.0))
+    e0, e1 = image_noise(img, 100.0)
+    assert e1 == pytest.approx(v1, rel=0.05)
+    assert e0 == pytest.approx(v0, rel=0.25)   # read noise is the small part next to 400 x 2 at the fluid level
