@@ -163,7 +163,8 @@ def _refine_wall(norm, axis_yx, r, *, voxel_um, origin_um, width_px: float = 6.0
     (noise moves both alike); ``lo + (hi - lo) erfc((rho - r) / (sqrt 2 s)) / 2``
     is fitted to it on the pixels within ``width_px`` pixels of the first circle
     (axis, radius, blur width and the two levels free).  The first circle is
-    kept if the fit fails or moves it by more than two pixels.
+    kept if the fit fails or moves it by more than four pixels (the first circle
+    of a low-SNR stack sits 2.3 pixels out: 3054 um for a 3000 um container).
     """
     from scipy.optimize import least_squares
     from scipy.special import erfc
@@ -190,8 +191,8 @@ def _refine_wall(norm, axis_yx, r, *, voxel_um, origin_um, width_px: float = 6.0
     except (ValueError, FloatingPointError):
         return Container(axis_yx, 2 * r)
     ay, ax, rr = fit.x[:3]
-    if not (fit.success and np.all(np.isfinite(fit.x)) and abs(rr - r) < 2 * dyx
-            and math.hypot(ay - axis_yx[0], ax - axis_yx[1]) < 2 * dyx):
+    if not (fit.success and np.all(np.isfinite(fit.x)) and abs(rr - r) < 4 * dyx
+            and math.hypot(ay - axis_yx[0], ax - axis_yx[1]) < 4 * dyx):
         return Container(axis_yx, 2 * r)
     return Container((float(ay), float(ax)), float(2 * rr))
 

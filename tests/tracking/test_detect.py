@@ -83,12 +83,14 @@ def test_floor_is_found_below_the_fluid():
     assert isinstance(Container((0, 0), 10).to_dict(), dict)
 
 
-def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack():
-    """A realistic render (PSF 12 um laterally, shot + read noise, beads against the wall): the sub-pixel
-    wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone was ~6 um wide)."""
+@pytest.mark.parametrize("preset", ["realistic", "lowsnr"])
+def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(preset):
+    """A realistic or low-SNR render (PSF 12 um laterally, shot + read noise, beads against the wall): the
+    sub-pixel wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone was ~6 um
+    wide, and at low SNR 2.3 px out, which the fit's old 2-pixel acceptance refused)."""
     from simulation.render import RenderParams, Window, render_image
 
-    params = RenderParams.preset("realistic", container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
+    params = RenderParams.preset(preset, container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
                                  seed=2)
     ang = np.linspace(0, 2 * np.pi, 7)[:-1]
     c = np.column_stack([np.full(6, 320.0), 1300.0 + 890.0 * np.sin(ang), 1250.0 + 890.0 * np.cos(ang)])
@@ -101,3 +103,21 @@ def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack():
     assert cont is not None
     assert cont.diameter_um == pytest.approx(2400.0, abs=1.5)
     assert np.hypot(cont.axis_yx_um[0] - 1300.0, cont.axis_yx_um[1] - 1250.0) < 1.5
+
+
+def test_wall_refinement_corrects_a_first_circle_three_pixels_out():
+    """At low SNR the pixel-edge circle sat 2.3 px outside a 3000 um wall (3054 um); the sub-pixel fit
+    found 3000.5 um but its old 2-pixel acceptance kept the first circle."""
+    from tracking.detect import _refine_wall
+
+    from simulation.render import RenderParams, Window, render_image
+
+    params = RenderParams.preset("lowsnr", container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
+                                 seed=3)
+    win = Window((0.0, 2500.0), (0.0, 2600.0), (0.0, 1300.0))
+    img = render_image(np.zeros((0, 3)), np.zeros(0), params, win)
+    vox = tuple(params.voxel_um)
+    origin = tuple(0.5 * v for v in vox)
+    norm = normalise(img, fluid_levels(img))
+    cont = _refine_wall(norm, (1300.0, 1250.0), 1200.0 + 3.0 * vox[1], voxel_um=vox, origin_um=origin)
+    assert cont.diameter_um == pytest.approx(2400.0, abs=2.0)
