@@ -67,6 +67,13 @@ class TrackConfig:
         Largest rigid stage shift between taps looked for by the registration,
         in D along each axis (a bound keeps an ordered packing from registering
         one bead spacing off; raise it if the stage really moves that far).
+    max_sweeps, settle_sigma : int, float
+        After the ``n_sweeps`` (cold) or ``warm_sweeps`` (warm) full sweeps,
+        the beads whose centre still moved by more than ``settle_sigma``
+        standard errors in the last sweep are swept again with their
+        neighbours, up to ``max_sweeps`` sweeps in all.  Jacobi sweeps contract
+        slowly where neighbours moved far: on a tap whose surface layers flowed
+        by 0.05-0.1 D, errors were 1.7 um after two sweeps and 0.21 um after six.
     stride : int
         The 3D refinement (and the PSF fit) uses every ``stride``-th row and
         column of the image: about ``stride**2`` times fewer voxels, centre
@@ -91,6 +98,8 @@ class TrackConfig:
     cage_min_change: int = 2
     workers: int = 1
     max_shift_D: float = 0.5
+    max_sweeps: int = 8
+    settle_sigma: float = 0.2
     stride: int = 1
 
     def __post_init__(self):
@@ -104,7 +113,7 @@ class TrackConfig:
         positive("diameter_um", allow_none=True)
         for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
             positive(name)
-        for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers", "stride"):
+        for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers", "stride", "max_sweeps"):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= 1):
                 raise ParameterError(f"{name}={v!r} must be an integer >= 1")
@@ -112,8 +121,8 @@ class TrackConfig:
             sz, sxy = self.psf_sigma_um
             if not (sz >= 0 and sxy >= 0):
                 raise ParameterError(f"psf_sigma_um={self.psf_sigma_um!r} must be two widths >= 0 (sigma_z, sigma_xy)")
-        if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0:
-            raise ParameterError("jump_min_D, memory and cage_min_change must be >= 0")
+        if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0 or self.settle_sigma < 0:
+            raise ParameterError("jump_min_D, memory, cage_min_change and settle_sigma must be >= 0")
 
     def replace(self, **changes) -> "TrackConfig":
         return dataclasses.replace(self, **changes)

@@ -290,7 +290,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         lap("psf")
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
                            n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall,
-                           stride=config.stride)
+                           stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma)
         keep = _plausible(res, radius_um, lo, hi)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         lap("refine")
@@ -303,7 +303,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
     kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall,
-              stride=config.stride)
+              stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma)
     res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
     lap("warm_refine")
@@ -407,7 +407,8 @@ def _pad(res, n):
         return np.concatenate([a, np.full((n,) + a.shape[1:], fill, a.dtype)])
 
     return RefineResult(grow(res.centres, np.nan), grow(res.radii, np.nan), grow(res.sigma, np.nan),
-                        grow(res.levels, np.nan), grow(res.rms, np.nan), grow(res.nvox, 0), res.noise)
+                        grow(res.levels, np.nan), grow(res.rms, np.nan), grow(res.nvox, 0), res.sweeps,
+                        res.noise)
 
 
 def _keep_frozen_stats(new, old, active):
@@ -512,7 +513,7 @@ def _subset(res, keep):
     from .refine import RefineResult
 
     return RefineResult(res.centres[keep], res.radii[keep], res.sigma[keep], res.levels[keep], res.rms[keep],
-                        res.nvox[keep])
+                        res.nvox[keep], res.sweeps, res.noise)
 
 
 def _plausible(res, radius_um, lo, hi):

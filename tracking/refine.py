@@ -77,6 +77,10 @@ class RefineResult:
         Weighted residual RMS of each bead's fit, in units of the noise (about 1 for a good fit).
     nvox : ndarray (N,)
         Voxels used in each fit.
+    sweeps : int
+        Jacobi sweeps done.
+    noise : (float, float)
+        The voxel noise model (v0, v1) used for the weights, ADU^2.
     """
 
     centres: np.ndarray
@@ -85,6 +89,7 @@ class RefineResult:
     levels: np.ndarray
     rms: np.ndarray
     nvox: np.ndarray
+    sweeps: int = 0
     noise: tuple[float, float] = (1.0, 0.0)
 
 
@@ -195,7 +200,8 @@ def _fit_noise(lv, rs, factor):
 def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
                  active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
-                 inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0) -> RefineResult:
+                 inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0, max_sweeps: int | None = None,
+                 settle_sigma: float = 0.0) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -214,6 +220,12 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         Gaussian PSF widths in micrometres (voxel integration is added).
     n_sweeps : int
         Jacobi sweeps over the beads (neighbours updated between sweeps).
+    max_sweeps : int, optional
+        With ``settle_sigma`` > 0: after ``n_sweeps`` full sweeps, keep sweeping
+        (up to ``max_sweeps`` in all) the beads whose centre moved by more than
+        ``settle_sigma`` standard errors in the last sweep, and their neighbours.
+    settle_sigma : float
+        See ``max_sweeps``; 0 does exactly ``n_sweeps`` sweeps.
     n_iter : int
         Gauss-Newton iterations per bead per sweep.
     fit_radius : bool
@@ -283,17 +295,37 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     # half a radius during its iterations (farther and the fit is not a refinement any more)
     rmax = float(radii.max()) if n else 0.0
     slack = 0.5 * rmax
-    for sweep in range(max(1, n_sweeps)):
+    n_min = max(1, int(n_sweeps))
+    n_max = max(n_min, int(max_sweeps)) if (max_sweeps is not None and settle_sigma > 0) else n_min
+    cur = act.copy()
+    done = 0
+    while True:
         nb_ptr, nb_idx = neighbour_lists(centres, radii, 0.5 * (1.25 * pad + blur_reach + slack))
-        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, act, nb_ptr, nb_idx, sxy, sz, pad, n_iter,
+        before = centres
+        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, cur, nb_ptr, nb_idx, sxy, sz, pad, n_iter,
                     free, float(inner_exclusion), v0, v1, int(stride), float(tol), p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])
+        done += 1
+        if done >= n_max:
+            break
+        if done >= n_min:
+            # Jacobi sweeps contract slowly where neighbours moved far (a flowing surface layer: 3.7 um of error
+            # after one sweep, 0.45 after four, 0.21 after six): go on with the beads that still move by more
+            # than settle_sigma of their standard error, and with their neighbours (whose models just changed)
+            sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :3], 0.0, None))
+            unsettled = cur & (np.abs(centres - before) > settle_sigma * np.maximum(sig, 1e-12)).any(axis=1)
+            if not unsettled.any():
+                break
+            nxt = unsettled.copy()
+            for k in np.flatnonzero(unsettled):
+                nxt[nb_idx[nb_ptr[k]:nb_ptr[k + 1]]] = True
+            cur = nxt & act
     var = np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :4], 0.0, None)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan))  # in noise sd
-    return RefineResult(centres.copy(), radii.copy(), np.sqrt(var), lv.copy(), rms, stats[:, 1].astype(np.int64),
+    return RefineResult(centres.copy(), radii.copy(), np.sqrt(var), lv.copy(), rms, stats[:, 1].astype(np.int64), done,
                         (v0, v1))
 
 
