@@ -106,12 +106,16 @@ class Container:
         return {"kind": "cylinder", "diameter_um": self.diameter_um, "axis_yx_um": list(self.axis_yx_um)}
 
 
-def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 0.01) -> Container | None:
+def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 0.01,
+                   radius_um: float | None = None) -> Container | None:
     """Find the container wall: pixels dark in every slice, bounded by a circle.
 
     The glass outside the container is dark at every height, while every
     column inside it crosses fluid somewhere.  The boundary of the always-dark
-    region is fitted with a circle (algebraic least squares).
+    region is fitted with a circle (algebraic least squares).  In a single
+    section beads are dark too: only dark regions touching the border that
+    survive an opening (a twentieth of the field) and, given ``radius_um``,
+    hold more dark area than two bead sections count as glass.
 
     Returns
     -------
@@ -124,9 +128,24 @@ def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 
     brightest = f.max(axis=0) if img.shape[0] > 1 else f[0]
     brightest = ndi.uniform_filter(brightest, size=5)
     outside = brightest < 0.5
-    if img.shape[0] == 1:
-        # a single section: beads are dark too; only large dark regions touching the border count
-        outside = ndi.binary_opening(outside, iterations=max(3, min(outside.shape) // 20))
+    section = img.shape[0] == 1
+    if section:
+        # a single section: beads are dark too; only large dark regions touching the border count. The
+        # opening only picks the regions: its wide structuring element rounds their outline off the wall
+        # (a 6000 um container came out 6501 um), so the outline is the unopened region's
+        big = ndi.binary_opening(outside, iterations=max(3, min(outside.shape) // 20))
+        lab_b, n_b = ndi.label(big)
+        edge_b = np.unique(np.concatenate([lab_b[0], lab_b[-1], lab_b[:, 0], lab_b[:, -1]]))
+        edge_b = edge_b[edge_b > 0]
+        if radius_um is not None and len(edge_b):
+            # glass, not beads cut by the border: more dark area than two bead sections
+            area = np.bincount(lab_b.ravel(), minlength=n_b + 1) * float(voxel_um[1] * voxel_um[2])
+            edge_b = edge_b[area[edge_b] > 2.0 * math.pi * radius_um**2]
+        big = np.isin(lab_b, edge_b)
+        if n_b == 0 or big.mean() < min_outside_fraction:
+            return None
+        lab0, _ = ndi.label(outside)
+        outside = np.isin(lab0, np.unique(lab0[big & (lab0 > 0)]))
     lab, n = ndi.label(outside)
     if n == 0:
         return None
@@ -141,10 +160,19 @@ def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 
         return None
     y = origin_um[1] + voxel_um[1] * jj
     x = origin_um[2] + voxel_um[2] * ii
-    A = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
-    sol, *_ = np.linalg.lstsq(A, x**2 + y**2, rcond=None)
-    xc, yc, c = sol
-    r = math.sqrt(max(c + xc**2 + yc**2, 0.0))
+    dyx = 0.5 * (voxel_um[1] + voxel_um[2])
+    use = np.ones(len(x), bool)
+    for _ in range(6 if section else 1):
+        A = np.column_stack([2 * x[use], 2 * y[use], np.ones(int(use.sum()))])
+        sol, *_ = np.linalg.lstsq(A, x[use] ** 2 + y[use] ** 2, rcond=None)
+        xc, yc, c = sol
+        r = math.sqrt(max(c + xc**2 + yc**2, 0.0))
+        # in a section, beads touching the glass join its dark region: their outlines lie inside the circle
+        # and are trimmed (points more than 3 px off the current circle), then the circle is refitted
+        nxt = np.abs(np.hypot(x - xc, y - yc) - r) < 3 * dyx
+        if nxt.sum() < 10 or np.array_equal(nxt, use):
+            break
+        use = nxt
     # the edge pixels lie just outside the wall: move half a pixel in
     r -= 0.5 * 0.5 * (voxel_um[1] + voxel_um[2])
     if img.shape[0] > 1:

@@ -127,8 +127,11 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
     with warnings.catch_warnings():
         # trackpy 0.7 sorts with inplace=True, which pandas >= 3.1 deprecates; not ours to fix
         warnings.filterwarnings("ignore", message="The inplace keyword in DataFrame.sort_values is deprecated")
+        # adaptive search: where a subnetwork grows too large (dense single sections, whose heights carry
+        # sign errors) trackpy shrinks the range for that subnetwork only, down to 0.05 D, instead of failing
         linked = tp.link(lk, search_range=search_range_D * diameter_um, memory=memory, pos_columns=["z", "y", "x"],
-                         t_column="frame", link_strategy="auto")
+                         t_column="frame", link_strategy="auto", adaptive_stop=0.05 * diameter_um,
+                         adaptive_step=0.9)
     df["particle"] = linked["particle"].to_numpy().astype(np.int64)
     dup = df.duplicated(["frame", "particle"]).sum()
     if dup:

@@ -24,7 +24,7 @@ import pandas as pd
 from scipy import ndimage as ndi
 
 from .config import TrackConfig
-from .detect import fluid_levels, normalise, seed_beads
+from .detect import find_container, fluid_levels, normalise, seed_beads
 from .locate import BEAD_COLUMNS, SceneInfo, TapResult, _visible_fraction
 from .refine import image_noise, refine_stack
 
@@ -127,18 +127,30 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
         raise ValueError("locate_section needs a (Y, X) section")
     plane = float(origin_um[0])
     scene = scene or SceneInfo()
-    lv = fluid_levels(img)
+    if scene.container is None:
+        scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um)
+    inside = (scene.container.inside(img.shape, origin_um[1:], voxel_um[1:]) if scene.container is not None
+              else None)
+    lv = fluid_levels(img, inside=inside)
     norm = normalise(img, lv)
     if scene.noise is None:
         scene.noise = image_noise(img, lv.dark)
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0)
                                   else (2 * voxel_um[2], voxel_um[2]))
     scene.psf_sigma_um = tuple(psf)
-    # seeds: dark discs, their cue-brightened centres filled in
-    dark = ndi.binary_fill_holes(norm < 0.5)
+    # seeds: dark discs, their cue-brightened centres filled in -- only holes smaller than a bead's section
+    # (the container's glass can ring the whole field, and filling every hole then made the field one disc)
+    mask = norm < 0.5
+    holes, n_holes = ndi.label(ndi.binary_fill_holes(mask) & ~mask)
+    if n_holes:
+        area = np.bincount(holes.ravel(), minlength=n_holes + 1) * float(voxel_um[1] * voxel_um[2])
+        small = area < 0.8 * math.pi * radius_um**2
+        small[0] = False
+        mask = mask | small[holes]
+    dark = mask
     filled = np.where(dark, 0.0, 1.0).astype(np.float32)
     seeds, peak = seed_beads(filled, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-                             min_fraction=0.15)
+                             min_fraction=0.15, inside=inside)
     mode = "cold"
     if len(seeds) == 0:
         return TapResult(pd.DataFrame(columns=SECTION_COLUMNS), mode, scene=scene)
@@ -153,6 +165,13 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
                        levels=None, **kw)
     h_abs = np.abs(res.centres[:, 0] - plane)
     ok = np.all(np.isfinite(res.centres), axis=1) & (h_abs < radius_um) & (res.nvox > 0)
+    # a bead, not the container's glass: located to 0.1 R and its centre inside the wall (the glass outside a
+    # 6000 um container gave ~11 false discs per section)
+    with np.errstate(invalid="ignore"):
+        ok &= np.nan_to_num(res.sigma[:, 1:3], nan=np.inf).max(axis=1) < 0.1 * radius_um
+    if scene.container is not None:
+        (ay, ax), diam = scene.container.axis_yx_um, scene.container.diameter_um
+        ok &= np.hypot(res.centres[:, 1] - ay, res.centres[:, 2] - ax) < 0.5 * diam
     res_c, h_abs = res.centres[ok], h_abs[ok]
     sig = res.sigma[ok]
     r_apparent = np.sqrt(np.maximum(radius_um**2 - h_abs**2, 0.0))

@@ -83,3 +83,24 @@ def test_geometry_propagates_a_decided_sign():
     sign, src = resolve_signs(h, yx, cue, sd, R)
     assert list(sign[:2]) == [-1, 1] and list(src[:2]) == ["cue", "geometry"]
     assert src[2] == "default"
+
+
+def test_section_in_a_container_whose_glass_rings_the_field(tmp_path):
+    """The glass outside a container slightly smaller than the field rings the whole section: filling every
+    hole of the dark mask made the field one disc (1 bead of 97 found), and glass corners gave false discs."""
+    rng = np.random.default_rng(7)
+    P = RenderParams.preset("section").replace(container_diameter_um=2000.0, container_axis_yx_um=(1230.0, 1230.0))
+    plane = P.section_z_um
+    c = _two_layers(rng, plane)
+    c = c[np.hypot(c[:, 1] - 1230.0, c[:, 2] - 1230.0) + R < 995.0]        # inside the wall
+    win = Window(x_um=(0, 2460), y_um=(0, 2460), z_um=(0, 1200))
+    _, origin = win.grid(P.voxel_um)
+    imgs = [render_image(c, np.full(len(c), R), P, win, tap=t, check=False) for t in range(2)]
+    seq = aq.write_sequence(tmp_path / "sec", imgs, taps=range(2), voxel_um=(np.nan, *P.voxel_um[1:]),
+                            origin_um=(plane, origin[1], origin[2]), diameter_um=2 * R)
+    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=(P.psf_sigma_z_um, P.psf_sigma_xy_um)),
+                progress=False)
+    cont = res.run["scene"]["container"]
+    assert cont is not None and abs(cont["diameter_um"] - 2000.0) < 10.0
+    frac, rmse = _check(res.positions, [c, c], plane)   # every cut bead found, none in the glass
+    assert frac >= 0.99 and rmse <= 0.01 * 2 * R
