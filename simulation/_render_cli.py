@@ -84,6 +84,9 @@ def run(args) -> int:
         if tty:
             print(f"\rtapjump render: image {i}/{n}", end="", flush=True)
 
+    if args.min_taps is not None and args.around_jumps is None:
+        raise ParameterError("--min-taps widens an --around-jumps range; give --around-jumps K too "
+                             "(or an explicit --taps range)")
     out = render_sequence(source, args.out, params=params, window=window, taps=taps,
                           around_jumps=args.around_jumps, min_taps=args.min_taps, format=args.format,
                           compression=None if args.compression == "none" else args.compression,

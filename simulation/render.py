@@ -1054,8 +1054,8 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
     -------
     (axis_yx_um, taps, window, n_jumps) : tuple
         Container axis (y, x) um, the contiguous taps to image (starting one
-        before the first jump), the window moved to the axis, and the number
-        of jumps it holds.
+        before the first jump, unless ``min_taps`` widened the range), the
+        window moved to the axis, and the number of jumps it holds.
     """
     if source.jumps is None:
         raise ParameterError("--around-jumps needs the simulator's jumps.parquet in the run directory; "
@@ -1101,6 +1101,9 @@ def choose_around_jumps(source: PositionSource, k: int, params: RenderParams, wi
                              "or use a larger window / container")
     _, t0, t1, axis = best
     tap_list = [t for t in range(max(t0 - 1, int(source.taps[0])), t1 + 1) if t in stored]
+    if not tap_list:
+        raise ParameterError(f"the chosen jumps (taps {t0}..{t1}) fall on taps whose positions are not stored; "
+                             "simulate with --save-every 1 or pick --taps among the stored ones")
     if min_taps is not None and len(tap_list) < min_taps:
         avail = sorted(stored)
         lo_i, hi_i = avail.index(tap_list[0]), avail.index(tap_list[-1])

@@ -151,9 +151,9 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
     ``stride`` > 1 fits on every stride-th row and column only (the
     uncertainties are those of that subset).  Gauss-Newton stops after
     ``n_iter`` steps, or once a step's Newton decrement ``step' J'W J step``
-    falls below ``tol`` (in units of the residual variance: the step is then
-    far below the parameters' standard errors, and the last pass's Jacobian and
-    cost stand for the final point).
+    falls below ``tol`` (in units of the residual variance: the step is then at
+    most sqrt(tol) standard errors, and Gauss-Newton's quadratic convergence
+    leaves far less; the last pass's Jacobian and cost stand for the final point).
     """
     nz, ny, nx = image.shape
     oz, oy, ox = origin[0], origin[1], origin[2]

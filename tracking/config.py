@@ -71,7 +71,8 @@ class TrackConfig:
         After the ``n_sweeps`` (cold) or ``warm_sweeps`` (warm) full sweeps,
         the beads whose centre still moved by more than ``settle_sigma``
         standard errors in the last sweep are swept again with their
-        neighbours, up to ``max_sweeps`` sweeps in all.  Jacobi sweeps contract
+        neighbours, up to ``max_sweeps`` sweeps in all (also in a warm tap's
+        refits of suspicious beads and of new beads with their neighbours).  Jacobi sweeps contract
         slowly where neighbours moved far: on a tap whose surface layers flowed
         by 0.05-0.1 D, errors were 1.7 um after two sweeps and 0.21 um after six.
     stride : int

@@ -342,6 +342,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     scene.ghosts = list(seen)
     lap("unexplained")
     n_new = len(seeds)
+    fitted = np.zeros(0, bool)
     if n_new:
         sxy, sz = effective_sigmas(psf, voxel_um)
         new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
@@ -356,14 +357,11 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         levels = np.vstack([res.levels, lv_new])
         # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
         # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
-        res_new = refine_stack(img, centres, radii, n_sweeps=1, active=focus, levels=levels, **kw)
+        res_new = refine_stack(img, centres, radii, n_sweeps=1, active=focus, levels=levels,
+                               **{**kw, "max_sweeps": None})
         n_refit += n_new
         keep = ~focus | _plausible(res_new, radius_um, lo, hi)
-        # a region none of whose seeds fitted as a bead is remembered, and skipped while it stays the same
         fitted = keep[len(res.centres):]
-        for g, reg in enumerate(regions):
-            if not fitted[owner == g].any():
-                scene.ghosts.append(reg)
         centres = np.where(focus[:, None], res_new.centres, centres)[keep]
         radii = np.where(focus, res_new.radii, radii)[keep]
         levels = np.where(focus[:, None], res_new.levels, levels)[keep]
@@ -381,6 +379,14 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         else:
             res = _subset(base, np.ones(len(n_slices), bool))
         lap("new_refit")
+    # a small region where no bead fitted (no seed at all, or none of its own seeds converged) is remembered and
+    # skipped while it stays the same; a region whose seeds were all another region's duplicates is not
+    bead_um3 = (4 / 3) * math.pi * radius_um**3
+    for g, (centroid, volume, seeded) in enumerate(regions):
+        mine = owner == g
+        failed = (not seeded) or (mine.any() and not fitted[mine].any())
+        if failed and volume < 0.5 * bead_um3:
+            scene.ghosts.append((centroid, volume))
     df = _table(res, res.centres, res.radii, n_slices, lo, hi)
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
     skipped = 1.0 - n_new / max(len(df), 1)
@@ -408,7 +414,7 @@ def _pad(res, n):
 
     return RefineResult(grow(res.centres, np.nan), grow(res.radii, np.nan), grow(res.sigma, np.nan),
                         grow(res.levels, np.nan), grow(res.rms, np.nan), grow(res.nvox, 0), res.sweeps,
-                        res.noise)
+                        res.noise, None if res.contrast_z is None else grow(res.contrast_z, np.nan))
 
 
 def _keep_frozen_stats(new, old, active):
@@ -417,6 +423,8 @@ def _keep_frozen_stats(new, old, active):
     new.sigma[frozen] = old.sigma[frozen]
     new.rms[frozen] = old.rms[frozen]
     new.nvox[frozen] = old.nvox[frozen]
+    if new.contrast_z is not None and old.contrast_z is not None:
+        new.contrast_z[frozen] = old.contrast_z[frozen]
 
 
 def _prev_levels(prev):
@@ -432,10 +440,11 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
     voxels per radius); each connected unexplained region is then seeded at full
     resolution on its own bounding box (plus a bead's margin), so a warm tap
     with a few jumps never pays for a distance transform of the whole stack.
-    ``ghosts`` are regions whose seeds did not fit as beads on an earlier tap
-    (slivers of beads cut by a face, not tracked): a region at the same place
-    with the same volume (within 10 % and 2 % of a bead) is skipped, because
-    the image there did not change.
+    ``ghosts`` are regions smaller than half a bead whose seeds did not fit as
+    beads on an earlier tap (slivers of beads cut by a face, not tracked): a
+    region at the same place with the same volume as when it was first
+    remembered (within 10 % and 2 % of a bead) is skipped, because the image
+    there did not change.
 
     Returns
     -------
@@ -443,8 +452,9 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
         (z, y, x) in micrometres.
     region : ndarray (K,) of int
         Index into ``regions`` of each seed's region.
-    regions : list of (centroid (3,), volume um^3)
-        The regions seeded this tap.
+    regions : list of (centroid (3,), volume um^3, seeded)
+        The regions searched this tap (``seeded``: seed_beads found a seed there,
+        kept or dropped as a duplicate of another region's).
     seen : list of (centroid, volume)
         The ghosts found again, unchanged (to carry to the next tap).
     """
@@ -484,7 +494,7 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
             hits = gtree.query_ball_point(centroid, 0.25 * radius_um)
             same = [h for h in hits if abs(sizes[k] - ghosts[h][1]) < 0.1 * ghosts[h][1] + 0.02 * bead_um3]
             if same:
-                seen.append((centroid, float(sizes[k])))
+                seen.append(ghosts[same[0]])  # the first record: a slowly growing sliver is re-seeded in time
                 continue
         k0 = np.maximum(np.array([s.start for s in sl]) * f - pad, 0)
         k1 = np.minimum(np.array([s.stop for s in sl]) * f + pad, norm.shape)
@@ -495,7 +505,7 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
         sub = np.where(Pbox < 0.5, norm[box], 1.0).astype(np.float32)
         seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=o_box, radius_um=radius_um,
                               inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
-        regions.append((centroid, float(sizes[k])))
+        regions.append((centroid, float(sizes[k]), len(seeds) > 0))
         found.extend(seeds)
         owner.extend([len(regions) - 1] * len(seeds))
     if not found:
@@ -513,17 +523,19 @@ def _subset(res, keep):
     from .refine import RefineResult
 
     return RefineResult(res.centres[keep], res.radii[keep], res.sigma[keep], res.levels[keep], res.rms[keep],
-                        res.nvox[keep], res.sweeps, res.noise)
+                        res.nvox[keep], res.sweeps, res.noise, None if res.contrast_z is None else res.contrast_z[keep])
 
 
 def _plausible(res, radius_um, lo, hi):
-    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume, and
-    located to better than 0.1 R (a dark blob of noise in an empty stack fits with a centre uncertainty of
-    ~0.7 R; a bead at SNR 1.2 is located to ~0.006 R)."""
+    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume, located
+    to better than 0.1 R (a bead at SNR 1.2 is located to ~0.006 R), and darker than the fluid by more than
+    10 standard errors of that contrast (a blob of noise in an empty stack fitted b0 = -0.4 ADU, sigma 0.09 R;
+    a bead at SNR 1.2 has ~100)."""
     c, r = res.centres, res.radii
     finite = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (res.nvox > 0)
     ok_r = (r > 0.75 * radius_um) & (r < 1.25 * radius_um)
     near = np.all((c > lo - 0.5 * radius_um) & (c < hi + 0.5 * radius_um), axis=1)
     with np.errstate(invalid="ignore"):
         located = np.nan_to_num(res.sigma[:, :3], nan=np.inf).max(axis=1) < 0.1 * radius_um
-    return finite & ok_r & near & located
+    dark = np.ones(len(r), bool) if res.contrast_z is None else ~(res.contrast_z < 10.0)
+    return finite & ok_r & near & located & dark

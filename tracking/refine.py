@@ -81,6 +81,9 @@ class RefineResult:
         Jacobi sweeps done.
     noise : (float, float)
         The voxel noise model (v0, v1) used for the weights, ADU^2.
+    contrast_z : ndarray (N,)
+        Fluid level above the bead's dark level, b0, over its standard error:
+        a bead is a significant dark object (a blob of noise fits b0 ~ 0).
     """
 
     centres: np.ndarray
@@ -91,6 +94,7 @@ class RefineResult:
     nvox: np.ndarray
     sweeps: int = 0
     noise: tuple[float, float] = (1.0, 0.0)
+    contrast_z: np.ndarray | None = None
 
 
 def _initial_levels(image, centres, radii, origin, voxel):
@@ -103,7 +107,10 @@ def _initial_levels(image, centres, radii, origin, voxel):
 
 
 def image_noise(image, dark=None, *, max_slabs: int = 4) -> tuple[float, float]:
-    """Voxel noise variance ``v0 + v1 (I - dark)`` (ADU^2) measured on the image itself.
+    """Voxel noise variance ``v0 + v1 (I - a)`` (ADU^2) measured on the image itself.
+
+    ``a`` is the bead interiors' level where the image has them (the lowest
+    bin of flat voxels), which is the dark level the fits find; else ``dark``.
 
     The residual of each voxel against the mean of its 2 (sections: 4) or 6
     face neighbours, in locally flat regions (bead interiors and open fluid,
@@ -301,7 +308,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     done = 0
     while True:
         nb_ptr, nb_idx = neighbour_lists(centres, radii, 0.5 * (1.25 * pad + blur_reach + slack))
-        before = centres
+        before = centres.copy()  # (with one bead the slices of p below are views of p)
         K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, cur, nb_ptr, nb_idx, sxy, sz, pad, n_iter,
                     free, float(inner_exclusion), v0, v1, int(stride), float(tol), p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
@@ -325,8 +332,10 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     var = np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :4], 0.0, None)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan))  # in noise sd
+    with np.errstate(divide="ignore", invalid="ignore"):
+        contrast = lv[:, 1] / np.sqrt(np.clip(cov[:, 5, 5], 0.0, None))
     return RefineResult(centres.copy(), radii.copy(), np.sqrt(var), lv.copy(), rms, stats[:, 1].astype(np.int64), done,
-                        (v0, v1))
+                        (v0, v1), contrast)
 
 
 def wall_darkness(shape_yx, origin_yx, voxel_yx, wall, sigma_xy_um) -> np.ndarray:

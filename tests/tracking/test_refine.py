@@ -112,3 +112,16 @@ def test_image_noise_recovers_a_known_signal_dependent_noise(nz):
     e0, e1 = image_noise(img, 100.0)
     assert e1 == pytest.approx(v1, rel=0.05)
     assert e0 == pytest.approx(v0, rel=0.25)   # read noise is the small part next to 400 x 2 at the fluid level
+
+
+def test_adaptive_sweeps_continue_until_the_beads_settle():
+    """One Gauss-Newton step per sweep: the adaptive sweeps go on until the centre stops moving (a single bead
+    once stopped after two sweeps, its before/after arrays being views of one buffer)."""
+    c = np.array([[500.0, 650.0, 800.0]])
+    shape, origin = (44, 110, 140), (0.0, 0.0, 0.0)
+    img = _image(c, [R], shape, origin)
+    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_iter=1, noise=(4.0, 2.0), tol=0.0)
+    short = refine_stack(img, c + 15.0, [R], n_sweeps=1, **kw)
+    res = refine_stack(img, c + 15.0, [R], n_sweeps=1, max_sweeps=8, settle_sigma=0.2, **kw)
+    assert np.abs(short.centres - c).max() > 0.05          # one step is not enough from 15 um off
+    assert res.sweeps > 2 and np.abs(res.centres - c).max() < 0.01
