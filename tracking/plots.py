@@ -15,8 +15,8 @@ def overlay_slices(image, beads, *, voxel_um, origin_um, path, n_slices: int = 6
 
     Parameters
     ----------
-    image : ndarray (Z, Y, X)
-        One tap.
+    image : ndarray (Z, Y, X) or (Y, X)
+        One tap (a single section is drawn in one panel).
     beads : DataFrame
         ``x_um, y_um, z_um, r_um`` (positions table rows of that tap).
     voxel_um, origin_um : tuple of 3 float
@@ -39,12 +39,17 @@ def overlay_slices(image, beads, *, voxel_um, origin_um, path, n_slices: int = 6
     from acquisition._atomic import atomic_path
 
     img = np.asarray(image)
+    section = img.ndim == 2
+    if section:      # a single section at z = origin_um[0]: one panel
+        img = img[None]
     ks = np.unique(np.linspace(0, img.shape[0] - 1, n_slices + 2).round().astype(int)[1:-1])
+    dz, dy, dx = voxel_um
+    oz, oy, ox = origin_um
+    if section:
+        dz, ks = 0.0, np.array([0])
     cols = min(3, len(ks))
     rows = math.ceil(len(ks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 4 * rows), squeeze=False)
-    dz, dy, dx = voxel_um
-    oz, oy, ox = origin_um
     extent = (ox - dx / 2, ox + dx * (img.shape[2] - 0.5), oy + dy * (img.shape[1] - 0.5), oy - dy / 2)
     for ax, k in zip(axes.ravel(), ks):
         z = oz + k * dz

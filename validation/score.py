@@ -25,15 +25,19 @@ __all__ = ["match_tap", "score", "Score"]
 AXES = ("x", "y", "z")
 
 
-def match_tap(found: pd.DataFrame, truth: pd.DataFrame, gate_um: float) -> tuple[np.ndarray, np.ndarray]:
-    """Optimal one-to-one matching of found to true centres within ``gate_um``; returns index pairs."""
+def match_tap(found: pd.DataFrame, truth: pd.DataFrame, gate_um: float,
+              columns=("x_um", "y_um", "z_um")) -> tuple[np.ndarray, np.ndarray]:
+    """Optimal one-to-one matching of found to true centres within ``gate_um``; returns index pairs.
+
+    ``columns`` are the coordinates compared (single sections match on ``x_um, y_um``: a wrong sign of
+    h moves z by 2|h| and is scored as a sign error, not as a missed bead)."""
     from scipy.optimize import linear_sum_assignment
     from scipy.spatial import cKDTree
 
     if len(found) == 0 or len(truth) == 0:
         return np.zeros(0, int), np.zeros(0, int)
-    a = found[["x_um", "y_um", "z_um"]].to_numpy(float)
-    b = truth[["x_um", "y_um", "z_um"]].to_numpy(float)
+    a = found[list(columns)].to_numpy(float)
+    b = truth[list(columns)].to_numpy(float)
     tree = cKDTree(b)
     pairs = tree.query_ball_point(a, gate_um)
     rows, cols, dist = [], [], []
@@ -104,7 +108,10 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     isbi_alpha, isbi_beta, isbi_jaccard (points), isbi_jaccard_tracks,
     isbi_tracks_truth/found/spurious (whole trajectories, gate 0.5 R, see
     :mod:`validation.isbi`); crb and rmse_over_crb with ``render_params``;
-    jump scores with ``jumps``.
+    jump scores with ``jumps``.  Single sections (``h_um`` in the positions,
+    ``above`` in the truth) are matched on (x, y) and add section_n_band,
+    section_abs_h_rmse_D, section_h_rmse_D and section_sign_right for the
+    beads with |h| in [0.1 R, 0.9 R].
 
     Returns
     -------
@@ -112,13 +119,15 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     """
     R = 0.5 * diameter_um
     positions = positions.reset_index(drop=True)
+    section = "h_um" in positions.columns and "above" in truth.columns
+    cols = ("x_um", "y_um") if section else ("x_um", "y_um", "z_um")
     rows = []
     scored_truth = truth["visible"] >= 0.5
     tp = fn = fp = 0
     unscored_found = []   # index labels of found rows matched to truth beads that are not scored
     for tap, tr in truth.groupby("tap"):
         fo = positions[positions["tap"] == tap]
-        fi, ti = match_tap(fo, tr, 0.5 * R)
+        fi, ti = match_tap(fo, tr, 0.5 * R, cols)
         matched_t = np.zeros(len(tr), bool)
         matched_t[ti] = True
         matched_f = np.zeros(len(fo), bool)
@@ -137,6 +146,9 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
                 row[f"sigma_{ax}_um"] = float(f.get(f"sigma_{ax}_um", np.nan))
                 row[f"true_{ax}_um"] = float(t[f"{ax}_um"])
                 row[f"{ax}_um"] = float(f[f"{ax}_um"])
+            if section:
+                row["h_um"] = float(f["h_um"])
+                row["true_h_um"] = float(t["z_um"] - (f["z_um"] - f["h_um"]))   # the plane: z - h of the found row
             rows.append(row)
     m = pd.DataFrame(rows)
     out = []
@@ -186,12 +198,26 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
             tf = ((ms[f"true_{ax}_um"].to_numpy() - org) / vox) % 1.0
             stat, p = _ks_pixel_locking(ff, tf)
             add(f"ks_pixel_lock_{ax}_p", p)
+    if section and len(ms):
+        add_section_scores(add, ms, R, diameter_um)
     add_isbi_scores(add, positions, truth[scored_truth], unscored_found, 0.5 * R)
-    if render_params is not None:
+    if render_params is not None and not section:   # the bound is computed for stacks
         add_crb(add, render_params, ms)
     if jumps is not None:
         add_jump_scores(add, positions, truth, jumps, m, jump_D, ambiguous_D)
     return Score(pd.DataFrame(out), m)
+
+
+def add_section_scores(add, ms, R, diameter_um):
+    """Single sections: height and sign of the beads with |h| in [0.1 R, 0.9 R] (the tracker issue's band)."""
+    h, ht = ms["h_um"].to_numpy(), ms["true_h_um"].to_numpy()
+    band = (np.abs(ht) >= 0.1 * R) & (np.abs(ht) <= 0.9 * R)
+    add("section_n_band", int(band.sum()))
+    if band.any():
+        e_abs = np.abs(h[band]) - np.abs(ht[band])
+        add("section_abs_h_rmse_D", np.sqrt(np.mean(e_abs**2)) / diameter_um, "D")
+        add("section_h_rmse_D", np.sqrt(np.mean((h[band] - ht[band]) ** 2)) / diameter_um, "D")
+        add("section_sign_right", float(np.mean(np.sign(h[band]) == np.sign(ht[band]))))
 
 
 def add_isbi_scores(add, positions, scored_truth, unscored_found, gate_um):

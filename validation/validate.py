@@ -57,6 +57,10 @@ SUMMARY = [
     ("jumps_found", "jumps catalogued", "{:.0f}"),
     ("jump_recall", "jump recall", "{:.2f}"),
     ("jump_precision", "jump precision", "{:.2f}"),
+    ("section_n_band", "sections: beads with |h| in [0.1 R, 0.9 R]", "{:.0f}"),
+    ("section_abs_h_rmse_D", "sections: |h| RMSE (D)", "{:.4f}"),
+    ("section_h_rmse_D", "sections: h RMSE, sign included (D)", "{:.4f}"),
+    ("section_sign_right", "sections: sign of h right", "{:.4f}"),
 ]
 
 

@@ -135,3 +135,23 @@ def test_crb_rows_with_the_render_model():
     assert s.value("rmse_over_crb_x") == pytest.approx(0.5 / crb[2])
     assert "crb_x_um" not in set(score(f, t, diameter_um=240.0, voxel_um=(24, 12, 12), origin_um=(0, 0, 0))
                                  .table["metric"])
+
+
+def test_single_sections_are_matched_in_the_plane_and_score_height_and_sign():
+    """Four discs cut by the plane at z = 500 um: one with the wrong sign of h, one with |h| 3 um off,
+    one outside the [0.1 R, 0.9 R] band; matched on (x, y), so the wrong sign is no missed bead."""
+    R, plane = 300.0, 500.0
+    h_true = np.array([150.0, -200.0, 100.0, 290.0])
+    truth = pd.DataFrame({"tap": 0, "particle": np.arange(4), "x_um": [0.0, 700.0, 1400.0, 2100.0], "y_um": 0.0,
+                          "z_um": plane + h_true, "visible": 1.0, "d_D": np.nan, "above": h_true > 0})
+    h_found = np.array([150.0, 200.0, 103.0, 290.0])          # bead 1: wrong sign; bead 2: |h| 3 um off
+    found = pd.DataFrame({"tap": 0, "particle": np.arange(4), "x_um": truth.x_um, "y_um": 0.0,
+                          "z_um": plane + h_found, "h_um": h_found, "sigma_x_um": 1.0, "sigma_y_um": 1.0,
+                          "sigma_z_um": 1.0})
+    t = score(found, truth, diameter_um=2 * R, voxel_um=(np.nan, 6.0, 6.0), origin_um=(plane, 0.0, 0.0)).table
+    v = t.set_index("metric")["value"]
+    assert v["recall"] == 1.0 and v["precision"] == 1.0
+    assert v["section_n_band"] == 3                             # 290 um = 0.97 R is outside the band
+    assert v["section_sign_right"] == pytest.approx(2 / 3)
+    assert v["section_abs_h_rmse_D"] == pytest.approx(np.sqrt(9.0 / 3) / 600.0)
+    assert v["section_h_rmse_D"] == pytest.approx(np.sqrt((400.0**2 + 9.0) / 3) / 600.0)
