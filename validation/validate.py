@@ -216,13 +216,14 @@ def plot_validation(sc, positions, truth, *, diameter_um: float, path) -> Path:
     for a, colour in zip("xyz", ("C0", "C1", "C2")):
         if len(m):
             e = m[f"e{a}_um"].to_numpy() / diameter_um
-            ax.hist(e, bins=40, histtype="step", color=colour,
+            ax.hist(1e3 * e, bins=40, histtype="step", color=colour,
                     label=f"{a}: RMSE {np.sqrt(np.mean(e**2)):.2e} D")
         crb = t.get(f"crb_{a}_um", np.nan)
         if np.isfinite(crb):
-            ax.axvline(crb / diameter_um, color=colour, ls=":", lw=1)
-            ax.axvline(-crb / diameter_um, color=colour, ls=":", lw=1)
-    ax.set_xlabel("found - true centre (D); dotted: +-Cramer-Rao bound")
+            ax.axvline(1e3 * crb / diameter_um, color=colour, ls=":", lw=1)
+            ax.axvline(-1e3 * crb / diameter_um, color=colour, ls=":", lw=1)
+    # in units of 1e-3 D: tick labels like -0.0008 overlapped each other
+    ax.set_xlabel("found - true centre (10^-3 D); dotted: +-Cramer-Rao bound")
     ax.set_ylabel("beads x taps")
     ax.legend(fontsize=8)
     ax.set_title("centre error")
