@@ -292,6 +292,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                            n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall,
                            stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma)
         keep = _plausible(res, radius_um, lo, hi)
+        keep &= _not_duplicate(res, keep, radius_um)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         lap("refine")
         accuracy_warnings(img, df, radius_um=radius_um, voxel_um=voxel_um, psf_sigma_um=psf, noise=scene.noise)
@@ -375,6 +376,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
             res = res3
             n_refit += int(near.sum())
             keep = _plausible(res, radius_um, lo, hi)
+            keep &= _not_duplicate(res, keep, radius_um, prefer=~focus)
             res, n_slices = _subset(res, keep), n_slices[keep]
         else:
             res = _subset(base, np.ones(len(n_slices), bool))
@@ -517,6 +519,30 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
         if keep[i] and keep[j]:
             keep[j] = False
     return found[keep], owner[keep], regions, seen
+
+
+def _not_duplicate(res, keep, radius_um, prefer=None):
+    """Mask that drops the second of two kept fits closer than R (hard spheres touch at 2 R: two fits that
+    close converged onto one bead).  The one in ``prefer`` (a bead tracked from the previous tap) stays, else
+    the one with the smaller residual."""
+    from scipy.spatial import cKDTree
+
+    out = np.ones(len(keep), bool)
+    idx = np.flatnonzero(keep)
+    if len(idx) < 2:
+        return out
+    pairs = cKDTree(res.centres[idx]).query_pairs(radius_um, output_type="ndarray")
+    rms = np.nan_to_num(res.rms, nan=np.inf)
+    for a, b in pairs:
+        i, j = idx[a], idx[b]
+        if not (out[i] and out[j]):
+            continue
+        if prefer is not None and prefer[i] != prefer[j]:
+            drop = j if prefer[i] else i
+        else:
+            drop = j if rms[i] <= rms[j] else i
+        out[drop] = False
+    return out
 
 
 def _subset(res, keep):

@@ -125,3 +125,16 @@ def test_adaptive_sweeps_continue_until_the_beads_settle():
     res = refine_stack(img, c + 15.0, [R], n_sweeps=1, max_sweeps=8, settle_sigma=0.2, **kw)
     assert np.abs(short.centres - c).max() > 0.05          # one step is not enough from 15 um off
     assert res.sweeps > 2 and np.abs(res.centres - c).max() < 0.01
+
+
+def test_two_fits_on_one_bead_keep_one():
+    from tracking.locate import _not_duplicate
+    from tracking.refine import RefineResult
+
+    c = np.array([[500.0, 500.0, 500.0], [505.0, 498.0, 503.0], [500.0, 1100.0, 500.0]])
+    res = RefineResult(c, np.full(3, R), np.full((3, 4), 0.1), np.zeros((3, 5)), np.array([1.2, 1.0, 1.0]),
+                       np.full(3, 1000))
+    keep = np.ones(3, bool)
+    np.testing.assert_array_equal(_not_duplicate(res, keep, R), [False, True, True])        # smaller residual stays
+    np.testing.assert_array_equal(_not_duplicate(res, keep, R, prefer=np.array([True, False, True])),
+                                  [True, False, True])                                     # the tracked bead stays
