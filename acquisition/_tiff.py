@@ -87,6 +87,34 @@ class TiffInfo:
     memmappable: bool
 
 
+def _check_page_header(page, counts, path) -> None:
+    """A damaged IFD that still parses: a tag given twice, or uncompressed data of the wrong size.
+
+    (One flipped byte turned a zlib file's Compression tag into a second ImageWidth tag: the plane
+    was then read as uncompressed, 251 bytes of deflate stream for 240 bytes of pixels, silently.)
+    """
+    tags = getattr(page, "tags", None)   # a TiffFrame (later planes of a file) shares its key frame's header
+    codes = [t.code for t in tags.values()] if tags is not None else []
+    if len(codes) != len(set(codes)):
+        dup = sorted({c for c in codes if codes.count(c) > 1})
+        raise SequenceError(path, f"the file is damaged: its image header gives tag(s) {dup} more than once",
+                            "re-copy or re-export the file")
+    if tags is not None and len(counts):
+        # pixel data must not overlap the file header, this IFD or the values its tags point to (a flipped
+        # byte in StripOffsets made a plane read 240 header bytes as pixels)
+        meta = [(0, 8), (int(page.offset), int(page.offset) + 2 + 12 * len(codes) + 4)]
+        meta += [(int(t.valueoffset), int(t.valueoffset) + int(t.valuebytecount)) for t in tags.values()
+                 if int(t.valuebytecount) > 4]
+        for o, c in zip(page.dataoffsets, counts):
+            if any(o < b and a < o + c for a, b in meta):
+                raise SequenceError(path, "the file is damaged: an image plane's data overlap the file's header",
+                                    "re-copy or re-export the file")
+    key = getattr(page, "keyframe", None) or page
+    if int(key.compression) == 1 and len(counts) and int(sum(counts)) != int(key.nbytes):
+        raise SequenceError(path, f"the file is damaged: an uncompressed image plane holds {int(sum(counts))} "
+                            f"bytes where its size needs {int(key.nbytes)}", "re-copy or re-export the file")
+
+
 def _check_complete(tif, series, path) -> None:
     size = tif.filehandle.size
     n_pages = len(tif.pages)  # walks the whole IFD chain: a cut chain logs an error (caught by tiff_guard)
@@ -100,8 +128,22 @@ def _check_complete(tif, series, path) -> None:
             raise SequenceError(path, f"the file is truncated: image data need {series.dataoffset + series.nbytes} "
                                 f"bytes but the file has {size}",
                                 "re-copy or re-export the file; a truncated transfer is the usual cause")
+        # contiguous data are read from the first plane's offset on: every plane's own offset must agree, and
+        # the first plane's header must be sound (one flipped byte of StripOffsets shifted the whole stack)
+        pages = [p for p in series.pages if p is not None]
+        if len(pages) == 1 and n_pages > 1 and series.nbytes == n_pages * int(pages[0].nbytes):
+            pages = [tif.pages[k] for k in range(n_pages)]   # an ImageJ stack: one series page, one IFD per plane
+        if pages:
+            _check_page_header(pages[0], pages[0].databytecounts, path)
+            step = series.nbytes // max(len(pages), 1)
+            for k, page in enumerate(pages):
+                offs = page.dataoffsets
+                if len(offs) and int(offs[0]) != int(series.dataoffset) + k * step:
+                    raise SequenceError(path, "the file is damaged: its image planes are not where its header "
+                                        "says", "re-copy or re-export the file")
         return
     end = 0
+    spans = []
     for page in series.pages:
         if page is None:
             raise SequenceError(path, "the file is truncated or damaged: some image planes are missing",
@@ -110,8 +152,14 @@ def _check_complete(tif, series, path) -> None:
         if len(offs) and any(c == 0 for c in counts):
             raise SequenceError(path, "the file is damaged: an image plane has no data",
                                 "re-copy or re-export the file")
+        _check_page_header(page, counts, path)
         if len(offs):
             end = max(end, max(o + c for o, c in zip(offs, counts)))
+            spans.extend((int(o), int(o) + int(c)) for o, c in zip(offs, counts))
+    spans.sort()
+    if any(b[0] < a[1] for a, b in zip(spans[:-1], spans[1:])):
+        raise SequenceError(path, "the file is damaged: the data of two image planes overlap (a wrong strip offset)",
+                            "re-copy or re-export the file")
     if end > size:
         raise SequenceError(path, f"the file is truncated: image data need {end} bytes but the file has {size}",
                             "re-copy or re-export the file; a truncated transfer is the usual cause")

@@ -158,3 +158,21 @@ def test_corrupted_zarr_metadata(data):
             np.testing.assert_array_equal(g, w)
     finally:
         shutil.rmtree(d)
+
+
+@pytest.mark.parametrize("compression,byte,value", [("zlib", 46, 0), (None, 90, 113), (None, 90, 0)])
+def test_damaged_ifd_found_by_hypothesis_is_refused(compression, byte, value):
+    """Examples hypothesis found: the Compression tag turned into a second ImageWidth (a zlib plane read
+    as raw pixels), and StripOffsets moved by 1 and by 112 bytes (planes read shifted or from the header)."""
+    imgs = [np.random.default_rng(k).integers(0, 60000, (3, 12, 10), dtype=np.uint16) for k in range(3)]
+    d = _tmpdir()
+    try:
+        _write_folder(d, imgs, compression)
+        f = d / "tap_001.tif"
+        raw = bytearray(f.read_bytes())
+        raw[byte] = value
+        f.write_bytes(bytes(raw))
+        with pytest.raises(aq.SequenceError, match="damaged"):
+            _read_all(d)
+    finally:
+        shutil.rmtree(d)
