@@ -69,16 +69,21 @@ def _write_folder(d, imgs, compression):
                          resolution=(1.0, 1.0), metadata={"axes": "ZYX", "spacing": 1.0, "unit": "um"})
 
 
+def _folder_with_raw_tap(compression):
+    """A folder of three per-tap files; returns it, the images, the middle tap's path and its bytes."""
+    imgs = [np.random.default_rng(k).integers(0, 60000, (3, 12, 10), dtype=np.uint16) for k in range(3)]
+    d = _tmpdir()
+    _write_folder(d, imgs, compression)
+    f = d / "tap_001.tif"
+    return d, imgs, f, bytearray(f.read_bytes())
+
+
 @SETTINGS
 @given(data=st.data(), compression=st.sampled_from([None, "zlib"]))
 def test_corrupted_header_bytes_in_folder(data, compression):
     """Flip bytes outside the pixel data of one tap: the result is exact or a SequenceError."""
-    imgs = [np.random.default_rng(k).integers(0, 60000, (3, 12, 10), dtype=np.uint16) for k in range(3)]
-    d = _tmpdir()
+    d, imgs, f, raw = _folder_with_raw_tap(compression)
     try:
-        _write_folder(d, imgs, compression)
-        f = d / "tap_001.tif"
-        raw = bytearray(f.read_bytes())
         with tifffile.TiffFile(f) as tif:
             pixel_ranges = [(o, o + c) for p in tif.pages for o, c in zip(p.dataoffsets, p.databytecounts)]
         header = [i for i in range(len(raw)) if not any(a <= i < b for a, b in pixel_ranges)]
@@ -164,12 +169,8 @@ def test_corrupted_zarr_metadata(data):
 def test_damaged_ifd_found_by_hypothesis_is_refused(compression, byte, value):
     """Examples hypothesis found: the Compression tag turned into a second ImageWidth (a zlib plane read
     as raw pixels), and StripOffsets moved by 1 and by 112 bytes (planes read shifted or from the header)."""
-    imgs = [np.random.default_rng(k).integers(0, 60000, (3, 12, 10), dtype=np.uint16) for k in range(3)]
-    d = _tmpdir()
+    d, imgs, f, raw = _folder_with_raw_tap(compression)
     try:
-        _write_folder(d, imgs, compression)
-        f = d / "tap_001.tif"
-        raw = bytearray(f.read_bytes())
         raw[byte] = value
         f.write_bytes(bytes(raw))
         with pytest.raises(aq.SequenceError, match="damaged"):
