@@ -15,7 +15,7 @@ def _track(args) -> int:
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
-                      warm_start=not args.cold, stride=args.stride)
+                      warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
     if args.plot and len(res.positions):
         from .plots import overlay_slices
@@ -69,6 +69,10 @@ def register(sub) -> None:
     p.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
                         "default 1)")
+    p.add_argument("--floor-um", type=float, metavar="Z",
+                   help="single sections: height of the container floor in the image frame, µm (no bead centre "
+                        "lies below Z + R, which decides the side of the deep beads); default: the sequence's "
+                        "z_floor_um, else unused")
     p.add_argument("--csv", action="store_true", help="also write positions.csv")
     p.add_argument("--plot", action="store_true", help="draw the first tap's detections over its slices (detections.png)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")

@@ -81,6 +81,12 @@ class TrackConfig:
         errors and the reported uncertainties about ``stride`` times larger.
         1 (default) uses every voxel; 2-3 suit finely sampled stacks (beads of
         40 px and more) where speed matters more than the last factor in accuracy.
+    z_floor_um : float or None
+        Height of the container floor in the image frame, µm (single sections only: a section does
+        not show the floor, and no bead centre lies below ``z_floor_um + R``, which decides the
+        side of the plane of the beads with ``|h| > plane - z_floor_um - R``).  None takes the
+        sequence's ``z_floor_um`` (``sequence.json``) where it has one; without either the floor
+        is not used.
     """
 
     diameter_um: float | None = None
@@ -102,6 +108,7 @@ class TrackConfig:
     max_sweeps: int = 8
     settle_sigma: float = 0.2
     stride: int = 1
+    z_floor_um: float | None = None
 
     def __post_init__(self):
         def positive(name, allow_none=False):
@@ -122,6 +129,9 @@ class TrackConfig:
             sz, sxy = self.psf_sigma_um
             if not (sz >= 0 and sxy >= 0):
                 raise ParameterError(f"psf_sigma_um={self.psf_sigma_um!r} must be two widths >= 0 (sigma_z, sigma_xy)")
+        if self.z_floor_um is not None and not (isinstance(self.z_floor_um, (int, float))
+                                                and math.isfinite(self.z_floor_um)):
+            raise ParameterError(f"z_floor_um={self.z_floor_um!r} must be a finite height in µm (or None)")
         if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0 or self.settle_sigma < 0:
             raise ParameterError("jump_min_D, memory, cage_min_change and settle_sigma must be >= 0")
 

@@ -205,7 +205,8 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
                   "hashes": _file_hashes(Path(seq.path))},
         "diameter_um": diameter,
         "config": config.to_dict(),
-        "scene": {"container": scene.get("container"), "z_floor_um": scene.get("z_floor_um"),
+        "scene": {"container": scene.get("container"),
+                  "z_floor_um": _section_floor(seq, config) if seq.is_section else scene.get("z_floor_um"),
                   "psf_sigma_um": scene.get("psf_sigma_um"), "noise_adu2": scene.get("noise")},
         "taps": stats,
         "summary": {"n_positions": int(len(positions)), "n_particles": int(positions["particle"].nunique())
@@ -344,6 +345,14 @@ def _run_dask(seq, blocks, parts, config, radius, bar, scheduler):
             cluster.close()
 
 
+def _section_floor(seq, config):
+    """Floor height (µm, image frame) for a single-section sequence: the config's, else the sidecar's, else None."""
+    if config.z_floor_um is not None:
+        return float(config.z_floor_um)
+    z = getattr(getattr(seq, "meta", None), "z_floor_um", None)
+    return None if z is None else float(z)
+
+
 def _positions(beads, seq, diameter, config, shifts):
     cols = POSITION_COLUMNS
     if len(beads) == 0:
@@ -355,7 +364,8 @@ def _positions(beads, seq, diameter, config, shifts):
         unsigned["z_um"] = float(seq.origin_um[0]) + unsigned["h_um"].abs()
         linked = link_taps(unsigned, diameter_um=diameter, search_range_D=config.search_range_D,
                            memory=config.memory, shifts=shifts)
-        linked = resolve_track_signs(linked, 0.5 * diameter, float(seq.origin_um[0]))
+        linked = resolve_track_signs(linked, 0.5 * diameter, float(seq.origin_um[0]),
+                                     z_floor_um=_section_floor(seq, config))
     else:
         linked = link_taps(beads, diameter_um=diameter, search_range_D=config.search_range_D, memory=config.memory,
                            shifts=shifts)
