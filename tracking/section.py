@@ -4,15 +4,40 @@ A bead whose centre lies at height h from the section plane shows a dark disc
 of apparent radius ``r = sqrt(R^2 - h^2)``.  Each disc is fitted with the same
 blurred-sphere model as a stack (:mod:`tracking.refine`), evaluated on the
 plane only, with R fixed at the nominal radius, so the fit gives (y, x, |h|).
-The sign of h is left open by the radius; the paper's appearance cue decides
-it: beads of the lower layer (centre below the plane) show a dark outline and
-a brighter centre, beads of the upper layer are uniformly black.  The disc's
-inner part (inside 0.7 of its apparent radius) is left out of the fit and its
-mean normalised brightness ``cue`` is measured instead.  Where the cue is too
-weak to decide, hard-sphere geometry does: two beads whose discs are closer
-than 2R must be separated by at least ``sqrt(4R^2 - s^2)`` in height, which
-forbids some sign pairs; the constraints are propagated from the decided
-beads (:func:`resolve_signs`).
+
+The sign of h (above or below the plane) is left open by the radius.  The rules
+that decide it, strongest first, all physics:
+
+1. **Appearance cue** (per tap, :func:`resolve_signs`).  The paper's lower-layer
+   beads show a dark outline and a brighter centre, upper-layer beads are
+   uniformly black.  The disc's inner part (inside 0.7 of its apparent radius)
+   is left out of the fit and its mean normalised brightness measured; only the
+   brightness above what axial blur alone gives a black bead counts (where the
+   bead's pole lies within the PSF's axial extent of the plane, a fraction
+   ``Phi(-(R - |h|) / sigma_z)`` of the PSF sees fluid).  A tap where fewer
+   than 5 % of the discs are bright has no cue (switched off, or a matched index).
+2. **Container floor** (per trajectory, :func:`resolve_track_signs`).  No bead
+   centre lies below ``z_floor + R``: a disc with ``|h| > plane - z_floor - R``
+   is above the plane.  The floor is not seen in a section; it comes from
+   ``TrackConfig.z_floor_um`` or the sequence's ``z_floor_um``.
+3. **Hard spheres** (per trajectory).  In every tap, two beads whose discs are
+   closer than 2R are ``sqrt(s^2 + (|h_1| -+ |h_2|)^2)`` apart on the same /
+   opposite sides; a distance below 2R is an overlap, which hard spheres do not
+   have.  Floor and pair overlaps are weighed alike, as the log-likelihood that
+   the measured overlap (with its propagated uncertainty) hides no true one,
+   counted from contact (a pair measured exactly touching says nothing).  The
+   assignment of signs violating the least of these is kept (a signed graph,
+   solved from its maximum-weight spanning forest with single-bead and cluster
+   flips), so one noisy constraint cannot poison a whole group of neighbours.
+4. **Compaction drift** (per trajectory): beads sink, so |h| shrinks above the
+   plane.  Only a tie-breaker: it decides the one global bit of a group of
+   beads that nothing above reaches (without cue or floor every group has one
+   such bit, and in a packing that does not sink it is a coin toss).
+
+A bead keeps its side along its trajectory between the steps where it may have
+crossed the plane: a jump (a step of 0.15 D or more) and any step where the
+crossing move ``|h_1| + |h_2|`` is no larger than the bead's largest vertical
+step between its jumps.
 """
 
 from __future__ import annotations
