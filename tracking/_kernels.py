@@ -33,6 +33,8 @@ _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _INVSQRTPI = 1.0 / math.sqrt(math.pi)
 NPAR = 9  # cz, cy, cx, R, a, b0, bz, by, bx
+#: a Gauss-Newton step (centre, radius) shorter than this fraction of the narrower blur width ends the iterations
+_LIN_STEP = 0.1
 
 
 @njit(cache=True, fastmath=False)
@@ -127,20 +129,13 @@ def _ball_dark(z, y, x, j, centres, radii, sxy, sz, reach):
 
 
 @njit(cache=True)
-def _neighbour_dark(z, y, x, k, centres, radii, nb_ptr, nb_idx, sxy, sz, reach, wall_dark, jj, ii):
-    """Model darkness at (z, y, x) of bead k's neighbours (and the wall's glass), bead k left out."""
-    pn = 0.0
-    if wall_dark.shape[0] > 0:
-        pn = wall_dark[jj, ii]
-    for q in range(nb_ptr[k], nb_ptr[k + 1]):
-        pn += _ball_dark(z, y, x, nb_idx[q], centres, radii, sxy, sz, reach)
-    return pn
-
-
-@njit(cache=True)
-def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
-             free, inner_excl, v0, v1, stride, tol, p_out, cov_out, stats_out):
+def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy, n_iter,
+             free, inner_excl, v0, v1, stride, tol, r_cap, p_out, cov_out, stats_out):
     """Fit bead k with its neighbours frozen; writes p_out (9), cov_out (9x9), stats_out (4).
+
+    The fit region is the spheroid of semi-axes R + ``pad_z`` (z) and R +
+    ``pad_xy`` (y, x) around the current centre: the blurred edge reaches
+    farther along the axial PSF.  The radius is kept below ``r_cap`` (when > 0).
 
     The neighbours' darkness comes from the CSR lists ``nb_ptr``/``nb_idx``
     (beads whose blurred image reaches bead k's fit region) at their input
@@ -159,6 +154,7 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
     oz, oy, ox = origin[0], origin[1], origin[2]
     dz, dy, dx = voxel[0], voxel[1], voxel[2]
     reach = 5.0 * max(sxy, sz)
+    lin_step = _LIN_STEP * min(sxy, sz)
     p = np.empty(NPAR)
     p[0] = centres[k, 0]
     p[1] = centres[k, 1]
@@ -183,83 +179,64 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
     i0 = 0
     i1 = 0
     st = max(1, stride)
-    # neighbours' darkness on the voxels within the fit region (plus a margin), computed once; NaN elsewhere
-    margin = 0.25 * roi_pad
-    rb = p[3] + roi_pad + margin
-    bk0 = max(0, int(math.floor((p[0] - rb - oz) / dz)))
-    bk1 = min(nz, int(math.ceil((p[0] + rb - oz) / dz)) + 1)
-    bj0 = max(0, int(math.floor((p[1] - rb - oy) / dy)))
-    bj1 = min(ny, int(math.ceil((p[1] + rb - oy) / dy)) + 1)
-    bi0 = max(0, int(math.floor((p[2] - rb - ox) / dx)))
-    bi1 = min(nx, int(math.ceil((p[2] + rb - ox) / dx)) + 1)
-    nbuf = np.full((max(bk1 - bk0, 0), max(bj1 - bj0, 0), max(bi1 - bi0, 0)), np.nan)
-    rb2 = rb * rb
+    # neighbours' darkness, filled in as the passes first visit a voxel (a box around the start with a margin
+    # for the bead's moves; NaN = not yet computed); a row's candidate neighbours are listed once per row
+    rbz = p[3] + 1.25 * pad_z
+    rbxy = p[3] + 1.25 * pad_xy
+    bk0 = max(0, int(math.floor((p[0] - rbz - oz) / dz)))
+    bk1 = min(nz, int(math.ceil((p[0] + rbz - oz) / dz)) + 1)
+    bj0 = max(0, int(math.floor((p[1] - rbxy - oy) / dy)))
+    bj1 = min(ny, int(math.ceil((p[1] + rbxy - oy) / dy)) + 1)
+    bi0 = max(0, int(math.floor((p[2] - rbxy - ox) / dx)))
+    bi1 = min(nx, int(math.ceil((p[2] + rbxy - ox) / dx)) + 1)
+    bj0 = (bj0 // st) * st   # the fitted rows and columns are multiples of the stride: store only those
+    bi0 = (bi0 // st) * st
+    nbuf = np.full((max(bk1 - bk0, 0), max((bj1 - bj0 + st - 1) // st, 0), max((bi1 - bi0 + st - 1) // st, 0)),
+                   np.nan)
     has_wall = wall_dark.shape[0] > 0
     nnb = nb_ptr[k + 1] - nb_ptr[k]
     row = np.empty(max(nnb, 1), np.int64)   # the neighbours whose blurred ball a row of voxels crosses
-    for kk in range(bk0, bk1):
-        z = oz + kk * dz
-        ddz = (z - p[0]) ** 2
-        for jj in range(bj0, bj1):
-            if jj % st != 0:
-                continue
-            y = oy + jj * dy
-            ddy = ddz + (y - p[1]) ** 2
-            if ddy > rb2:
-                continue
-            nrow = 0
-            for q in range(nb_ptr[k], nb_ptr[k + 1]):
-                j = nb_idx[q]
-                hi = radii[j] + reach
-                if (z - centres[j, 0]) ** 2 + (y - centres[j, 1]) ** 2 < hi * hi:
-                    row[nrow] = j
-                    nrow += 1
-            for ii in range(bi0, bi1):
-                if ii % st != 0:
-                    continue
-                x = ox + ii * dx
-                if ddy + (x - p[2]) ** 2 > rb2:
-                    continue
-                pn = wall_dark[jj, ii] if has_wall else 0.0
-                for q in range(nrow):
-                    pn += _ball_dark(z, y, x, row[q], centres, radii, sxy, sz, reach)
-                nbuf[kk - bk0, jj - bj0, ii - bi0] = pn
     it = 0
     converged = False
     while True:
-        # ROI around the current centre
-        rroi = p[3] + roi_pad
-        k0 = max(0, int(math.floor((p[0] - rroi - oz) / dz)))
-        k1 = min(nz, int(math.ceil((p[0] + rroi - oz) / dz)) + 1)
-        j0 = max(0, int(math.floor((p[1] - rroi - oy) / dy)))
-        j1 = min(ny, int(math.ceil((p[1] + rroi - oy) / dy)) + 1)
-        i0 = max(0, int(math.floor((p[2] - rroi - ox) / dx)))
-        i1 = min(nx, int(math.ceil((p[2] + rroi - ox) / dx)) + 1)
+        # ROI around the current centre: a spheroid, longer along the axial blur
+        rz = p[3] + pad_z
+        rxy = p[3] + pad_xy
+        k0 = max(0, int(math.floor((p[0] - rz - oz) / dz)))
+        k1 = min(nz, int(math.ceil((p[0] + rz - oz) / dz)) + 1)
+        j0 = max(0, int(math.floor((p[1] - rxy - oy) / dy)))
+        j1 = min(ny, int(math.ceil((p[1] + rxy - oy) / dy)) + 1)
+        i0 = max(0, int(math.floor((p[2] - rxy - ox) / dx)))
+        i1 = min(nx, int(math.ceil((p[2] + rxy - ox) / dx)) + 1)
         j0 = ((j0 + st - 1) // st) * st
         i0 = ((i0 + st - 1) // st) * st
         JtJ[:, :] = 0.0
         Jtr[:] = 0.0
         cost = 0.0
         nvox = 0
-        r2max = rroi * rroi
+        iz2 = 1.0 / (rz * rz)
+        ixy2 = 1.0 / (rxy * rxy)
         for kk in range(k0, k1):
             z = oz + kk * dz
             dzv = z - p[0]
             tz = (z - zref) / R0
+            ez = dzv * dzv * iz2
             for jj in range(j0, j1, st):
                 y = oy + jj * dy
                 dyv = y - p[1]
                 ty = (y - yref) / R0
-                r2y = dzv * dzv + dyv * dyv
-                if r2y > r2max:
+                ey = ez + dyv * dyv * ixy2
+                if ey > 1.0:
                     continue
+                r2y = dzv * dzv + dyv * dyv
+                nrow = -1
                 for ii in range(i0, i1, st):
                     x = ox + ii * dx
                     dxv = x - p[2]
                     tx = (x - xref) / R0
-                    r2 = r2y + dxv * dxv
-                    if r2 > r2max:
+                    if ey + dxv * dxv * ixy2 > 1.0:
                         continue
+                    r2 = r2y + dxv * dxv
                     if inner_excl > 0.0:
                         ra2 = p[3] * p[3] - dzv * dzv
                         if ra2 > 0.0 and dyv * dyv + dxv * dxv < inner_excl * inner_excl * ra2:
@@ -267,11 +244,23 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
                     r = math.sqrt(r2)
                     m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
                     pn = np.nan
-                    if bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1:
-                        pn = nbuf[kk - bk0, jj - bj0, ii - bi0]
+                    inbox = bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1
+                    if inbox:
+                        pn = nbuf[kk - bk0, (jj - bj0) // st, (ii - bi0) // st]
                     if pn != pn:
-                        pn = _neighbour_dark(z, y, x, k, centres, radii, nb_ptr, nb_idx, sxy, sz, reach,
-                                             wall_dark, jj, ii)
+                        if nrow < 0:
+                            nrow = 0
+                            for q in range(nb_ptr[k], nb_ptr[k + 1]):
+                                j = nb_idx[q]
+                                hi = radii[j] + reach
+                                if (z - centres[j, 0]) ** 2 + (y - centres[j, 1]) ** 2 < hi * hi:
+                                    row[nrow] = j
+                                    nrow += 1
+                        pn = wall_dark[jj, ii] if has_wall else 0.0
+                        for q in range(nrow):
+                            pn += _ball_dark(z, y, x, row[q], centres, radii, sxy, sz, reach)
+                        if inbox:
+                            nbuf[kk - bk0, (jj - bj0) // st, (ii - bi0) // st] = pn
                     fluid = 1.0 - m - pn
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid
@@ -350,9 +339,15 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
             p[u] += step[u]
         if p[3] < 0.3 * R0:
             p[3] = 0.3 * R0
+        if r_cap > 0.0 and p[3] > r_cap:
+            p[3] = r_cap
         it += 1
-        if tol > 0.0 and dec < tol * s2_now:
-            break  # the step is far below the standard errors: this pass's J and cost stand for the result
+        if tol > 0.0 and (dec < tol * s2_now or smax < lin_step):
+            # the step is far below the standard errors, or so small against the blur width that the model is
+            # linear over it (Gauss-Newton's own error ~ step^3 / s^2): this pass's J stands for the result and
+            # the cost is the linear model's prediction at the new point
+            cost -= dec
+            break
         if smax < 1e-3 * voxel[2]:
             converged = True  # one more pass refreshes J and the cost at the final point
     for u in range(NPAR):
@@ -389,8 +384,8 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
 
 
 @njit(cache=True, parallel=True)
-def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, roi_pad, n_iter,
-              free, inner_excl, v0, v1, stride, tol, p_out, cov_out, stats_out):
+def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
+              n_iter, free, inner_excl, v0, v1, stride, tol, r_cap, p_out, cov_out, stats_out):
     """Jacobi sweep: fit every active bead with all others frozen at their input values.
 
     ``nb_ptr``/``nb_idx`` (CSR) list for each bead the beads whose blurred
@@ -403,8 +398,8 @@ def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_pt
     n = centres.shape[0]
     for k in prange(n):
         if active[k]:
-            _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, roi_pad,
-                     n_iter, free, inner_excl, v0, v1, stride, tol, p_out[k], cov_out[k], stats_out[k])
+            _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
+                     n_iter, free, inner_excl, v0, v1, stride, tol, r_cap, p_out[k], cov_out[k], stats_out[k])
         else:
             p_out[k, 0] = centres[k, 0]
             p_out[k, 1] = centres[k, 1]
@@ -494,3 +489,44 @@ def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy
             if s > 0.0:
                 cy[k, kk] = sy / s
                 cx[k, kk] = sx / s
+
+
+@njit(cache=True, parallel=True)
+def block_mean_norm(image, fz, fy, fx, dark, inv, out):
+    """Means of (image - dark[k]) * inv[k] over blocks of fz x fy x fx voxels (k: the voxel's slice), float32 out.
+
+    ``out`` has shape (ceil(Z/fz), ceil(Y/fy), ceil(X/fx)); blocks cut by the
+    far faces repeat the last voxel (edge padding), so a partial block is not
+    darkened by missing voxels.  ``dark = 0, inv = 1`` gives plain block means.
+    """
+    nz, ny, nx = image.shape
+    bz, by, bx = out.shape
+    scale = 1.0 / (fz * fy * fx)
+    for kb in prange(bz):
+        for jb in range(by):
+            for ib in range(bx):
+                s = 0.0
+                for a in range(fz):
+                    kk = min(kb * fz + a, nz - 1)
+                    d = dark[kk]
+                    v = inv[kk]
+                    t = 0.0
+                    for b in range(fy):
+                        jj = min(jb * fy + b, ny - 1)
+                        for c in range(fx):
+                            ii = min(ib * fx + c, nx - 1)
+                            t += image[kk, jj, ii]
+                    s += (t - d * (fy * fx)) * v
+                out[kb, jb, ib] = s * scale
+
+
+@njit(cache=True, parallel=True)
+def normalise_slices(image, dark, inv, out):
+    """``out = (image - dark[k]) * inv[k]`` slice by slice (float32 out)."""
+    nz, ny, nx = image.shape
+    for kk in prange(nz):
+        d = dark[kk]
+        v = inv[kk]
+        for jj in range(ny):
+            for ii in range(nx):
+                out[kk, jj, ii] = (image[kk, jj, ii] - d) * v

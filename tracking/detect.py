@@ -18,7 +18,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads",
-           "bin_factors", "block_mean"]
+           "bin_factors", "block_mean", "block_normalised"]
 
 
 @dataclass
@@ -55,15 +55,18 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     img = image[None] if image.ndim == 2 else image
     b = int(max(1, block))
     if b > 1 and min(img.shape[1:]) >= 4 * b:
+        from . import _kernels as K
+
         ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
-        img = img[:, :ny, :nx].reshape(img.shape[0], ny // b, b, nx // b, b).mean(axis=(2, 4), dtype=np.float64)
+        means = np.empty((img.shape[0], ny // b, nx // b), np.float64)
+        K.block_mean_norm(img[:, :ny, :nx], 1, b, b, np.zeros(img.shape[0]), np.ones(img.shape[0]), means)
+        img = means
         if inside is not None:
             inside = inside[:ny, :nx].reshape(ny // b, b, nx // b, b).all(axis=(1, 3))
             if not inside.any():
                 inside = None
-    sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
-    dark = np.array([np.percentile(sel(sl), dark_pct) for sl in img], np.float64)
-    fluid = np.array([np.percentile(sel(sl), fluid_pct) for sl in img], np.float64)
+    flat = img[:, inside] if inside is not None else img.reshape(img.shape[0], -1)
+    dark, fluid = np.percentile(flat, [dark_pct, fluid_pct], axis=1).astype(np.float64)
     contrast = fluid - dark
     good = contrast > 0.5 * contrast.max()
     if good.sum() >= 3 and np.ptp(fluid[good]) > 0.05 * np.median(fluid[good]):
@@ -83,9 +86,24 @@ def level_block(radius_um: float, voxel_um) -> int:
 
 def normalise(image, levels: Levels) -> np.ndarray:
     """``(I - dark) / (fluid - dark)`` per slice, float32 (fluid ~ 1, beads ~ 0)."""
+    from . import _kernels as K
+
     img = image[None] if image.ndim == 2 else image
-    out = (img.astype(np.float32) - levels.dark[:, None, None].astype(np.float32))
-    out /= (levels.fluid - levels.dark)[:, None, None].astype(np.float32)
+    out = np.empty(img.shape, np.float32)
+    K.normalise_slices(img, np.asarray(levels.dark, np.float64),
+                       1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
+    return out[0] if image.ndim == 2 else out
+
+
+def block_normalised(image, levels: Levels, factors) -> np.ndarray:
+    """``block_mean(normalise(image, levels), factors)`` in one pass, without the full-resolution copy."""
+    from . import _kernels as K
+
+    img = image[None] if image.ndim == 2 else image
+    f = (1,) * (3 - len(factors)) + tuple(int(v) for v in factors)[-3:]
+    out = np.empty(tuple(-(-n // b) for n, b in zip(img.shape, f)), np.float32)
+    K.block_mean_norm(img, f[0], f[1], f[2], np.asarray(levels.dark, np.float64),
+                      1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
     return out[0] if image.ndim == 2 else out
 
 
@@ -255,6 +273,12 @@ def block_mean(arr, factors):
     f = tuple(int(b) for b in factors)[-a.ndim:]
     if all(b == 1 for b in f):
         return a
+    if a.ndim == 3 and a.dtype.kind in "fiu":
+        from . import _kernels as K
+
+        out = np.empty(tuple(-(-n // b) for n, b in zip(a.shape, f)), np.float32)
+        K.block_mean_norm(a, f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
+        return out
     pad = [(0, (-n) % b) for n, b in zip(a.shape, f)]
     if any(p[1] for p in pad):
         a = np.pad(a, pad, mode="edge")

@@ -23,6 +23,9 @@ from .refine import effective_sigmas, model_image, refine_stack
 
 __all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "accuracy_warnings", "BEAD_COLUMNS"]
 
+#: fitted radii are capped at this multiple of R (beyond 1.25 R a fit is no bead, see _plausible)
+_R_CAP = 1.3
+
 #: Columns of the per-tap bead table (lengths in micrometres, image frame).
 BEAD_COLUMNS = ["z_um", "y_um", "x_um", "r_um", "sigma_z_um", "sigma_y_um", "sigma_x_um", "sigma_r_um",
                 "n_slices", "edge", "chi", "visible"]
@@ -37,6 +40,7 @@ class SceneInfo:
     psf_sigma_um: tuple[float, float] = (0.0, 0.0)
     noise: tuple[float, float] | None = None   # voxel variance v0 + v1 (I - dark), ADU^2
     ghosts: list = field(default_factory=list)  # unexplained regions that fitted no bead: (centroid um, volume um^3)
+    floor_searched: bool = False  # find_floor ran (a scene without a floor in view is not searched every tap)
 
 
 @dataclass
@@ -262,14 +266,18 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
               if scene.container is not None else None)
     lv = fluid_levels(img, inside=inside, block=level_block(radius_um, voxel_um))
-    norm = normalise(img, lv)
+    # a warm tap needs the normalised image only on block means (the search for unexplained darkness) and
+    # around new beads: the full-resolution copy is made only when it is needed
+    norm = normalise(img, lv) if cold else None
     if scene.noise is None:
         from .refine import image_noise
 
         scene.noise = image_noise(img, lv.dark)
     lap("normalise")
-    if scene.z_floor_um is None:
-        scene.z_floor_um = find_floor(norm, inside, voxel_um=voxel_um, origin_um=origin_um)
+    if scene.z_floor_um is None and not scene.floor_searched:
+        scene.z_floor_um = find_floor(norm if norm is not None else normalise(img, lv), inside, voxel_um=voxel_um,
+                                      origin_um=origin_um)
+        scene.floor_searched = True
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
     wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
     sxy0, sz0 = effective_sigmas(psf or (voxel_um[0], voxel_um[2]), voxel_um)
@@ -290,7 +298,8 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         lap("psf")
         res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
                            n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall,
-                           stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma)
+                           stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
+                           max_radius_um=_R_CAP * radius_um)
         keep = _plausible(res, radius_um, lo, hi)
         keep &= _not_duplicate(res, keep, radius_um)
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
@@ -304,7 +313,8 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
     kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall,
-              stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma)
+              stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
+              max_radius_um=_R_CAP * radius_um)
     res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
     lap("warm_refine")
@@ -338,13 +348,14 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     n_slices = n_slices[ok]
     # unexplained dark matter: dark in the image, not dark in the model of the kept beads
     seeds, owner, regions, seen = _unexplained_seeds(
-        norm, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
+        img, lv, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
         psf_sigma_um=psf, wall=wall, min_fraction=config.min_visible, ghosts=scene.ghosts)
     scene.ghosts = list(seen)
     lap("unexplained")
     n_new = len(seeds)
     fitted = np.zeros(0, bool)
     if n_new:
+        norm = normalise(img, lv)
         sxy, sz = effective_sigmas(psf, voxel_um)
         new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
                                              sigma_z_um=sz, pad_um=3 * sxy)
@@ -434,9 +445,12 @@ def _prev_levels(prev):
     return prev[cols].to_numpy(float) if all(c in prev for c in cols) else None
 
 
-def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, radius_um, psf_sigma_um, wall,
+def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_um, radius_um, psf_sigma_um, wall,
                        min_fraction, ghosts=()):
     """Seeds in dark regions the model of the kept beads does not explain.
+
+    ``img`` is the raw stack and ``levels`` its :class:`~tracking.detect.Levels`;
+    the normalised image is formed on block means and inside the regions' boxes only.
 
     The search runs on block means (:func:`~tracking.detect.bin_factors`, ~8
     voxels per radius); each connected unexplained region is then seeded at full
@@ -463,13 +477,13 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
     from scipy import ndimage as ndi
     from scipy.spatial import cKDTree
 
-    from .detect import bin_factors, block_mean
+    from .detect import Levels, bin_factors, block_mean, block_normalised
 
     vox = np.asarray(voxel_um, float)
     org = np.asarray(origin_um, float)
     f = np.asarray(bin_factors(radius_um, vox), int)
     vb, ob = vox * f, org + 0.5 * (f - 1) * vox
-    nb = block_mean(norm, f)
+    nb = block_normalised(img, levels, f)
     Pb = model_image(nb.shape, centres, radii, voxel_um=tuple(vb), origin_um=tuple(ob), psf_sigma_um=psf_sigma_um,
                      wall=wall)
     U = (nb < 0.5) & (Pb < 0.1)
@@ -487,11 +501,10 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
     gc = np.array([g[0] for g in ghosts]).reshape(-1, 3)
     gtree = cKDTree(gc) if len(gc) else None
     found, owner, regions, seen = [], [], [], []
-    coms = ndi.center_of_mass(U, lab, np.arange(1, n + 1)) if n else []
     for k, sl in enumerate(ndi.find_objects(lab), start=1):
         if sl is None or sizes[k] < 0.05 * bead_um3:
             continue
-        centroid = np.asarray(coms[k - 1]) * vb + ob
+        centroid = (np.array(ndi.center_of_mass(lab[sl] == k)) + [s.start for s in sl]) * vb + ob
         if gtree is not None:
             hits = gtree.query_ball_point(centroid, 0.25 * radius_um)
             same = [h for h in hits if abs(sizes[k] - ghosts[h][1]) < 0.1 * ghosts[h][1] + 0.02 * bead_um3]
@@ -499,12 +512,13 @@ def _unexplained_seeds(norm, inside, centres, radii, *, voxel_um, origin_um, rad
                 seen.append(ghosts[same[0]])  # the first record: a slowly growing sliver is re-seeded in time
                 continue
         k0 = np.maximum(np.array([s.start for s in sl]) * f - pad, 0)
-        k1 = np.minimum(np.array([s.stop for s in sl]) * f + pad, norm.shape)
+        k1 = np.minimum(np.array([s.stop for s in sl]) * f + pad, img.shape)
         box = tuple(slice(a, b) for a, b in zip(k0, k1))
         o_box = tuple(org + k0 * vox)
         Pbox = model_image(tuple(k1 - k0), centres, radii, voxel_um=voxel_um, origin_um=o_box,
                            psf_sigma_um=psf_sigma_um, wall=wall)
-        sub = np.where(Pbox < 0.5, norm[box], 1.0).astype(np.float32)
+        nbox = normalise(img[box], Levels(levels.dark[box[0]], levels.fluid[box[0]]))
+        sub = np.where(Pbox < 0.5, nbox, 1.0).astype(np.float32)
         seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=o_box, radius_um=radius_um,
                               inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
         regions.append((centroid, float(sizes[k]), len(seeds) > 0))

@@ -257,20 +257,19 @@ class _BlockRunner:
                 self.scene, self.scene_ready = _scene_from(info), True
             self.prev_norm, self.prev_index = None, i
             return info
-        from .detect import fluid_levels, normalise
-
-        t0 = time.perf_counter()
+        t_read = time.perf_counter()
         img = seq[i]
+        t0 = time.perf_counter()   # a tap's seconds count from the image in memory (reading is timed apart)
+        read_s = t0 - t_read
         if seq.is_section:
-            return self._section(i, tap, img, part, t0)
-        norm = normalise(img, fluid_levels(img))
+            return self._section(i, tap, img, part, t0, read_s)
+        norm = self._coarse(img)
         shift = np.zeros(3)
         use_prev = self.prev
         if self.prev is not None and self.config.warm_start:
             if self.prev_norm is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
-                pimg = seq[self.prev_index]
-                self.prev_norm = normalise(pimg, fluid_levels(pimg))
-            shift = register_shift(self.prev_norm, norm, seq.voxel_um,
+                self.prev_norm = self._coarse(seq[self.prev_index])
+            shift = register_shift(self.prev_norm, norm, self._coarse_voxel,
                                    max_shift_um=self.config.max_shift_D * 2 * self.radius)
             # the stage moved: carry the previous beads along (sub-voxel shifts are left to the warm fit)
             if np.any(np.abs(shift) > 0.5 * np.asarray(seq.voxel_um)):
@@ -278,11 +277,24 @@ class _BlockRunner:
                 use_prev[["z_um", "y_um", "x_um"]] += shift
         res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
                            config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None)
-        info = self._save(part, tap, res, shift, t0)
+        info = self._save(part, tap, res, shift, t0, read_s)
         self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
         return info
 
-    def _save(self, part, tap, res, shift, t0):
+    def _coarse(self, img):
+        """The normalised stack on block means of ~8 voxels per bead radius: what the stage registration needs.
+
+        Phase correlation on these blocks (9x fewer voxels on a 12 um grid for
+        D = 600 um) places a stage shift within a fraction of a block; shifts
+        under half a voxel are left to the warm fit anyway.
+        """
+        from .detect import bin_factors, block_normalised, fluid_levels, level_block
+
+        f = bin_factors(self.radius, self.seq.voxel_um)
+        self._coarse_voxel = tuple(float(v) * b for v, b in zip(self.seq.voxel_um, f))
+        return block_normalised(img, fluid_levels(img, block=level_block(self.radius, self.seq.voxel_um)), f)
+
+    def _save(self, part, tap, res, shift, t0, read_s=0.0):
         """Write one finished tap (beads and its record) atomically; returns the record."""
         self.scene, self.scene_ready = res.scene, True
         beads = res.beads.copy()
@@ -290,19 +302,20 @@ class _BlockRunner:
         info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit,
                 "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
                 "shift_z_um": float(shift[0]), "shift_y_um": float(shift[1]), "shift_x_um": float(shift[2]),
-                "seconds": time.perf_counter() - t0, "stage_seconds": res.timings, "scene": _scene_dict(res.scene)}
+                "seconds": time.perf_counter() - t0, "read_seconds": read_s, "stage_seconds": res.timings,
+                "scene": _scene_dict(res.scene)}
         with atomic_path(part) as tmp:
             beads.to_parquet(tmp, index=False)
         atomic_write_text(part.with_suffix(".json"), json.dumps(info))
         return info
 
 
-    def _section(self, i, tap, img, part, t0):
+    def _section(self, i, tap, img, part, t0, read_s=0.0):
         from .section import locate_section
 
         res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
                              config=self.config, scene=self.scene if self.scene_ready else None)
-        info = self._save(part, tap, res, np.zeros(3), t0)
+        info = self._save(part, tap, res, np.zeros(3), t0, read_s)
         self.prev, self.prev_norm, self.prev_index = res.beads, None, i
         return info
 

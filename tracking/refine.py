@@ -208,7 +208,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
                  active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
                  inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0, max_sweeps: int | None = None,
-                 settle_sigma: float = 0.0) -> RefineResult:
+                 settle_sigma: float = 0.0, max_radius_um: float | None = None) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -245,9 +245,14 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     noise : (v0, v1), optional
         Voxel variance model v0 + v1 (I - a) in ADU^2 (I - a the modelled signal
         above the dark level); measured on the image (:func:`image_noise`) if omitted.
-    roi_pad_um : float, optional
-        Each bead is fitted on the voxels within R + ``roi_pad_um`` of its
-        centre; default 3.5 blur widths plus half a voxel.
+    roi_pad_um : float or (float, float), optional
+        Each bead is fitted on the voxels of the spheroid of semi-axes R +
+        pad_z (along z) and R + pad_xy (along y and x) around its centre, with
+        ``roi_pad_um`` = (pad_z, pad_xy) or one pad for all axes; default 3.5
+        of the wider blur width plus half a voxel on every axis.  (A spheroid
+        padded by each axis' own blur fits 23 % fewer voxels but tripled the
+        z error on face-cut beads of the ``realistic`` bench scene, 0.00047
+        -> 0.0013 D: the fluid voxels beside a bead pin its level gradients.)
     wall : (axis_yx_um, diameter_um), optional
         The container: the dark glass outside it is part of the model, so beads
         touching the wall are not pulled towards it.
@@ -264,6 +269,11 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         (the step's squared length in units of its covariance) falls below
         ``tol``: the step is then about ``sqrt(tol)`` standard errors or less.
         0 iterates to ``n_iter`` or a 1e-3-voxel step.
+    max_radius_um : float, optional
+        Radii are kept below this (a seed that is no bead -- a cut sliver, a
+        jumped bead's old place -- can otherwise grow its radius, and with it
+        its fit region, tenfold within a few sweeps; it is then rejected as
+        implausible all the same).
 
     Returns
     -------
@@ -282,7 +292,12 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     origin = np.asarray(origin_um, np.float64)
     voxel = np.asarray(voxel_um, np.float64)
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
-    pad = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel)) if roi_pad_um is None else float(roi_pad_um)
+    if roi_pad_um is None:
+        pad_z = pad_xy = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel))
+    else:
+        pad_z, pad_xy = (float(v) for v in np.broadcast_to(np.asarray(roi_pad_um, float), (2,)))
+    pad = max(pad_z, pad_xy)
+    r_cap = -1.0 if max_radius_um is None else float(max_radius_um)
     lv = _initial_levels(img, centres, radii, origin, voxel) if levels is None else np.array(levels, np.float64)
     act = np.ones(n, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     p = np.empty((n, K.NPAR))
@@ -309,8 +324,8 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     while True:
         nb_ptr, nb_idx = neighbour_lists(centres, radii, 0.5 * (1.25 * pad + blur_reach + slack))
         before = centres.copy()  # (with one bead the slices of p below are views of p)
-        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, cur, nb_ptr, nb_idx, sxy, sz, pad, n_iter,
-                    free, float(inner_exclusion), v0, v1, int(stride), float(tol), p, cov, stats)
+        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, cur, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
+                    n_iter, free, float(inner_exclusion), v0, v1, int(stride), float(tol), r_cap, p, cov, stats)
         centres = np.ascontiguousarray(p[:, :3])
         radii = np.ascontiguousarray(p[:, 3])
         lv = np.ascontiguousarray(p[:, 4:])
