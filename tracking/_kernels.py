@@ -432,8 +432,11 @@ def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
 
 
 @njit(cache=True, parallel=True)
-def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy, cx):
+def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, step, area, cy, cx):
     """Dark area and its centroid per bead and slice (stage 2: apparent radius r(z)).
+
+    ``step`` > 1 samples every step-th row and column (each sample stands for
+    step^2 pixels): stage 2 only starts the refinement.
 
     A voxel belongs to the bead whose surface is nearest (power distance
     |v - c|^2 - R^2, the tangent plane between touching beads); its darkness is
@@ -452,6 +455,9 @@ def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy
         j1 = min(ny, int(math.ceil((seeds[k, 1] + rr - origin[1]) / voxel[1])) + 1)
         i0 = max(0, int(math.floor((seeds[k, 2] - rr - origin[2]) / voxel[2])))
         i1 = min(nx, int(math.ceil((seeds[k, 2] + rr - origin[2]) / voxel[2])) + 1)
+        st = max(1, step)
+        j0 = ((j0 + st - 1) // st) * st
+        i0 = ((i0 + st - 1) // st) * st
         k0 = max(0, int(math.floor((seeds[k, 0] - rr - origin[0]) / voxel[0])))
         k1 = min(nz, int(math.ceil((seeds[k, 0] + rr - origin[0]) / voxel[0])) + 1)
         for kk in range(k0, k1):
@@ -459,9 +465,9 @@ def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy
             s = 0.0
             sy = 0.0
             sx = 0.0
-            for jj in range(j0, j1):
+            for jj in range(j0, j1, st):
                 y = origin[1] + jj * voxel[1]
-                for ii in range(i0, i1):
+                for ii in range(i0, i1, st):
                     x = origin[2] + ii * voxel[2]
                     d2 = (y - seeds[k, 1]) ** 2 + (x - seeds[k, 2]) ** 2
                     if d2 > rr * rr:
@@ -485,7 +491,7 @@ def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, area, cy
                     s += w
                     sy += w * y
                     sx += w * x
-            area[k, kk] = s * voxel[1] * voxel[2]
+            area[k, kk] = s * voxel[1] * voxel[2] * st * st
             if s > 0.0:
                 cy[k, kk] = sy / s
                 cx[k, kk] = sx / s
@@ -530,3 +536,84 @@ def normalise_slices(image, dark, inv, out):
         for jj in range(ny):
             for ii in range(nx):
                 out[kk, jj, ii] = (image[kk, jj, ii] - d) * v
+
+
+@njit(cache=True)
+def _edt_line(f, w2, d, v, zb):
+    """1D squared distance transform (Felzenszwalb & Huttenlocher): d[p] = min_q w2 (p - q)^2 + f[q]."""
+    n = f.shape[0]
+    k = -1
+    for q in range(n):
+        fq = f[q]
+        if fq == np.inf:
+            continue
+        s = 0.0
+        while k >= 0:
+            p = v[k]
+            s = ((fq + w2 * q * q) - (f[p] + w2 * p * p)) / (2.0 * w2 * (q - p))
+            if s <= zb[k]:
+                k -= 1
+            else:
+                break
+        if k < 0:
+            k = 0
+            v[0] = q
+            zb[0] = -np.inf
+        else:
+            k += 1
+            v[k] = q
+            zb[k] = s
+        zb[k + 1] = np.inf
+    if k < 0:
+        for q in range(n):
+            d[q] = np.inf
+        return
+    j = 0
+    for q in range(n):
+        while zb[j + 1] < q:
+            j += 1
+        d[q] = w2 * (q - v[j]) ** 2 + f[v[j]]
+
+
+@njit(cache=True, parallel=True)
+def distance_transform(mask, sz, sy, sx, out):
+    """Euclidean distance (sampling sz, sy, sx) from each True voxel of ``mask`` to the nearest False one.
+
+    Exact separable transform (three 1D lower-envelope passes); False voxels
+    get 0.  As :func:`scipy.ndimage.distance_transform_edt`, the array's
+    border is not background: a voxel's distance is to False voxels inside.
+    """
+    nz, ny, nx = mask.shape
+    for kk in prange(nz):
+        f = np.empty(nx)
+        d = np.empty(nx)
+        v = np.empty(nx, np.int64)
+        zb = np.empty(nx + 1)
+        for jj in range(ny):
+            for ii in range(nx):
+                f[ii] = np.inf if mask[kk, jj, ii] else 0.0
+            _edt_line(f, sx * sx, d, v, zb)
+            for ii in range(nx):
+                out[kk, jj, ii] = d[ii]
+    for kk in prange(nz):
+        f = np.empty(ny)
+        d = np.empty(ny)
+        v = np.empty(ny, np.int64)
+        zb = np.empty(ny + 1)
+        for ii in range(nx):
+            for jj in range(ny):
+                f[jj] = out[kk, jj, ii]
+            _edt_line(f, sy * sy, d, v, zb)
+            for jj in range(ny):
+                out[kk, jj, ii] = d[jj]
+    for jj in prange(ny):
+        f = np.empty(nz)
+        d = np.empty(nz)
+        v = np.empty(nz, np.int64)
+        zb = np.empty(nz + 1)
+        for ii in range(nx):
+            for kk in range(nz):
+                f[kk] = out[kk, jj, ii]
+            _edt_line(f, sz * sz, d, v, zb)
+            for kk in range(nz):
+                out[kk, jj, ii] = math.sqrt(d[kk])

@@ -61,12 +61,15 @@ def fit_height(z_um, r2_um2, *, weights=None):
     return float(z0), (math.sqrt(R2) if R2 > 0 else math.nan)
 
 
-def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um: float, pad_um: float):
+def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um: float, pad_um: float,
+                  step: int = 1):
     """Stage 2 for every seed: (z0, y, x, R) from the slice areas r(z) of a normalised stack.
 
     Slices whose dark area is below 30 % of the bead's largest section, or
     farther than 0.8 R from the current height, are left out (caps are
     dominated by blur and neighbours).
+
+    ``step`` > 1 measures the slice areas on every step-th row and column only.
 
     Returns
     -------
@@ -89,7 +92,7 @@ def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um:
     cy = np.zeros((n, nz))
     cx = np.zeros((n, nz))
     K.slice_areas(np.ascontiguousarray(norm, np.float32), np.asarray(origin_um, float), np.asarray(voxel_um, float),
-                  seeds, radii, ptr, idx, float(pad_um), area, cy, cx)
+                  seeds, radii, ptr, idx, float(pad_um), int(step), area, cy, cx)
     z = origin_um[0] + voxel_um[0] * np.arange(nz)
     centres = seeds.copy()
     out_r = radii.copy()

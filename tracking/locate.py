@@ -289,7 +289,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         if len(seeds) == 0:
             return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene, timings=timings)
         centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                                 sigma_z_um=sz0, pad_um=3 * sxy0)
+                                                 sigma_z_um=sz0, pad_um=3 * sxy0, step=config.stride)
         lap("heights")
         if psf is None:
             psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,

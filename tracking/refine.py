@@ -98,8 +98,9 @@ class RefineResult:
 
 
 def _initial_levels(image, centres, radii, origin, voxel):
-    lo = float(np.percentile(image, 1.0))
-    hi = float(np.percentile(image, 99.0))
+    # starting levels only (each bead fits its own): percentiles of ~1M evenly spaced voxels
+    flat = np.asarray(image).reshape(-1)
+    lo, hi = (float(v) for v in np.percentile(flat[::max(1, flat.size // (1 << 20))], [1.0, 99.0]))
     levels = np.zeros((len(centres), 5))
     levels[:, 0] = lo
     levels[:, 1] = max(hi - lo, 1e-6)

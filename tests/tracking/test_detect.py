@@ -7,7 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from tracking.detect import Container, find_container, find_floor, fluid_levels, normalise, seed_beads
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy import ndimage as ndi
+
+from tracking.detect import (Container, Levels, block_mean, block_normalised, distance_transform, find_container,
+                             find_floor, fluid_levels, normalise, seed_beads)
 from tracking.height import fit_height, stack_heights
 from tracking.refine import effective_sigmas, model_image
 
@@ -58,6 +63,36 @@ def test_seeds_and_heights_on_a_model_stack():
     assert np.all(used >= 2)
     assert np.abs(cen[:, 0] - c[idx, 0]).max() < 15.0   # height from r(z): better than a slice (24 um)
     assert np.abs(rad - R).max() < 15.0
+    # stage 2 on every 2nd row and column (what stride 2 uses) starts the refinement as well
+    cen2, rad2, used2 = stack_heights(f, seeds, R, voxel_um=VOX, origin_um=(0, 0, 0), sigma_z_um=sz, pad_um=3 * sxy,
+                                      step=2)
+    assert np.abs(cen2[:, 0] - c[idx, 0]).max() < 15.0 and np.abs(rad2 - R).max() < 15.0
+    assert np.abs(cen2[:, 1:] - cen[:, 1:]).max() < 12.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10**6), shape=st.tuples(st.integers(1, 9), st.integers(1, 12), st.integers(1, 12)),
+       samp=st.tuples(*[st.floats(0.5, 40.0)] * 3), frac=st.floats(0.05, 0.95))
+def test_distance_transform_equals_scipy(seed, shape, samp, frac):
+    mask = np.random.default_rng(seed).random(shape) < frac
+    got = distance_transform(mask, samp)
+    assert got.shape == mask.shape
+    np.testing.assert_allclose(got, ndi.distance_transform_edt(mask, sampling=samp), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(distance_transform(mask[0], samp[1:]), ndi.distance_transform_edt(mask[0], sampling=samp[1:]),
+                               rtol=1e-12, atol=1e-12)
+
+
+def test_block_means_of_the_normalised_stack_match_numpy():
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 1000, (7, 20, 23)).astype(np.uint16)
+    lv = Levels(rng.random(7) * 10, 500 + rng.random(7) * 10)
+    ref = (img - lv.dark[:, None, None]) / (lv.fluid - lv.dark)[:, None, None]
+    np.testing.assert_allclose(normalise(img, lv), ref, rtol=1e-6, atol=1e-6)
+    # far faces padded with their edge values (a partial block is not darkened by missing voxels)
+    pad = np.pad(ref, [(0, 1), (0, 1), (0, 1)], mode="edge")
+    want = pad.reshape(4, 2, 7, 3, 8, 3).mean(axis=(1, 3, 5))
+    np.testing.assert_allclose(block_normalised(img, lv, (2, 3, 3)), want, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(block_mean(ref, (2, 3, 3)), want, rtol=1e-6, atol=1e-6)
 
 
 def test_container_wall_is_found_and_absent_wall_skipped():
