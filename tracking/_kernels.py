@@ -92,14 +92,6 @@ def _sigma_t2(dz, r, sxy, sz):
 
 
 @njit(cache=True)
-def _dark(z, y, x, j, centres, radii, sxy, sz):
-    dzv = z - centres[j, 0]
-    r = math.sqrt(dzv * dzv + (y - centres[j, 1]) ** 2 + (x - centres[j, 2]) ** 2)
-    m, dm = ball_profile(r, radii[j], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
-    return m
-
-
-@njit(cache=True)
 def _solve_damped(A, g, lam):
     n = A.shape[0]
     M = A.copy()
@@ -414,6 +406,7 @@ def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
     """Dark fraction sum_j m_j on the grid (for residual maps and tests); out (Z, Y, X) float64."""
     nz, ny, nx = shape[0], shape[1], shape[2]
     n = centres.shape[0]
+    reach = 5.0 * max(sxy, sz)   # beyond it the profile is exactly 0 or 1 (ball_profile): a distance test decides
     for kk in prange(nz):
         z = origin[0] + kk * voxel[0]
         for j in range(n):
@@ -428,7 +421,7 @@ def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
                 y = origin[1] + jj * voxel[1]
                 for ii in range(i0, i1):
                     x = origin[2] + ii * voxel[2]
-                    out[kk, jj, ii] += _dark(z, y, x, j, centres, radii, sxy, sz)
+                    out[kk, jj, ii] += _ball_dark(z, y, x, j, centres, radii, sxy, sz, reach)
 
 
 @njit(cache=True, parallel=True)

@@ -358,7 +358,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         norm = normalise(img, lv)
         sxy, sz = effective_sigmas(psf, voxel_um)
         new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                             sigma_z_um=sz, pad_um=3 * sxy)
+                                             sigma_z_um=sz, pad_um=3 * sxy, step=config.stride)
         centres = np.vstack([res.centres, new_c])
         radii = np.concatenate([res.radii, new_r])
         n_slices = np.concatenate([n_slices, new_ns])

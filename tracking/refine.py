@@ -126,7 +126,8 @@ def image_noise(image, dark=None, *, max_slabs: int = 4) -> tuple[float, float]:
         Dark level per slice (ADU); default the 1st percentile of the image.
     max_slabs : int
         Large stacks are sampled: at most this many slabs of 7 slices, evenly
-        spaced in z (the noise does not depend on where it is measured).
+        spaced in z (the noise does not depend on where it is measured), and
+        no more than ~2M voxels in all.
     """
     img = np.asarray(image)
     if img.ndim == 2:
@@ -137,8 +138,10 @@ def image_noise(image, dark=None, *, max_slabs: int = 4) -> tuple[float, float]:
     dark = np.broadcast_to(np.asarray(dark, float), (nz,))
     sample = img[:: max(1, nz // 16)]
     contrast = float(np.percentile(sample, 99) - np.percentile(sample, 1)) or 1.0
-    if nz > 7 * max_slabs:
-        starts = np.linspace(0, nz - 7, max_slabs).round().astype(int)
+    # ~2M voxels measure the variance line to a fraction of a percent: fewer slabs of large slices
+    n_slabs = int(np.clip(math.ceil(2e6 / (7 * img[0].size)), 1, max_slabs))
+    if nz > 7 * n_slabs:
+        starts = np.linspace(0, nz - 7, n_slabs).round().astype(int)
         parts = [_noise_samples(img[a:a + 7].astype(np.float64), dark[a:a + 7], contrast) for a in starts]
         lv = np.concatenate([p[0] for p in parts])
         rs = np.concatenate([p[1] for p in parts])
