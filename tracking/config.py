@@ -75,6 +75,10 @@ class TrackConfig:
         refits of suspicious beads and of new beads with their neighbours).  Jacobi sweeps contract
         slowly where neighbours moved far: on a tap whose surface layers flowed
         by 0.05-0.1 D, errors were 1.7 um after two sweeps and 0.21 um after six.
+        ``settle_sigma`` 1 (default; was 0.2) gave the same 22-tap validation
+        on the ``realistic`` preset (RMSE 0.00011/0.00010/0.00013 D, error/sigma
+        spread 1.05-1.17 per quartile) with a warm-tap median of 5.2 s
+        instead of 8.5 s.
     stride : int
         The 3D refinement (and the PSF fit) uses every ``stride``-th row and
         column of the image: about ``stride**2`` times fewer voxels, centre
@@ -106,7 +110,7 @@ class TrackConfig:
     workers: int = 1
     max_shift_D: float = 0.5
     max_sweeps: int = 8
-    settle_sigma: float = 0.2
+    settle_sigma: float = 1.0
     stride: int = 1
     z_floor_um: float | None = None
 

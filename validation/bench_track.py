@@ -11,7 +11,8 @@ writes into ``--out``:
 ``bench_track.csv`` / ``bench_track.md``
     One row per (scene, method): ``first_tap_s`` (wall seconds of the first,
     cold tap), ``later_tap_s`` (median over the later taps: warm where the
-    setting warm-starts), ``s_per_stack`` (``later_tap_s``, or the first tap's
+    setting warm-starts) -- both from the image in memory: reading the file
+    is timed for neither method --, ``s_per_stack`` (``later_tap_s``, or the first tap's
     with one tap), ``link_s`` (trackpy: ``link``; tapjump: the wall time
     outside the per-tap work: linking, jumps, writing), recall, precision,
     centre RMSE per axis and combined (RMS over axes) in D, RMSE over the
@@ -62,9 +63,10 @@ SETTINGS = {
     "psf given": {"psf_sigma_um": "psf"},
     "cold": {"warm_start": False},
     "stride 2": {"stride": 2},
-    # every 3rd row and column, one warm sweep: ~10x fewer voxel evaluations, errors ~3x the default's
-    "fast": {"stride": 3, "warm_sweeps": 1, "n_sweeps": 2},
-    "fast, psf given": {"stride": 3, "warm_sweeps": 1, "n_sweeps": 2, "psf_sigma_um": "psf"},
+    # every 4th row and column, one warm sweep, sweeps settled at one standard error: ~16x fewer voxel
+    # evaluations per sweep, errors ~1.2-4x the default's
+    "fast": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},
+    "fast, psf given": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0, "psf_sigma_um": "psf"},
     "one warm sweep": {"warm_sweeps": 1},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
@@ -653,7 +655,8 @@ def write_outputs(table, out) -> None:
     text = (f"# tapjump bench track\n\n{info['date_utc']}; {info['cpu']}, {info['cores']} cores, load "
             f"{'/'.join(str(v) for v in info['load_1_5_15'])} at the start (per row: `load_before`).\n"
             "Seconds are wall-clock per stack (`first_tap_s`: the first, cold tap; `later_tap_s`: median of the "
-            "later taps, warm where the setting warm-starts); RMSE is the centre error against the truth in D. "
+            "later taps, warm where the setting warm-starts), from the image in memory (reading the file is timed "
+            "for neither method); RMSE is the centre error against the truth in D. "
             "Compare timings only within this run.\n\n" + markdown(table, MD_COLUMNS))
     if len(rt):
         text += ("\n## Against trackpy (same run, same stacks; > 1: tapjump faster / more accurate)\n\n"
