@@ -489,10 +489,16 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     U = (nb < 0.5) & (Pb < 0.1)
     if inside is not None:
         U &= (block_mean(np.asarray(inside, np.float32), f[1:]) > 0.999)[None]
-    U = ndi.binary_opening(U, iterations=1)
     bead_um3 = (4 / 3) * math.pi * radius_um**3
     vb3 = float(np.prod(vb))
     empty = (np.zeros((0, 3)), np.zeros(0, int), [], [])
+    if U.sum() * vb3 < 0.05 * bead_um3:
+        return empty
+    # the opening and the labels on the bounding box of the candidates (plus one empty cell: the same result)
+    lo_b = np.array([np.flatnonzero(U.any(axis=tuple(a for a in range(3) if a != ax))).min() for ax in range(3)])
+    hi_b = np.array([np.flatnonzero(U.any(axis=tuple(a for a in range(3) if a != ax))).max() for ax in range(3)])
+    lo_b, hi_b = np.maximum(lo_b - 1, 0), np.minimum(hi_b + 2, U.shape)
+    U = ndi.binary_opening(U[lo_b[0]:hi_b[0], lo_b[1]:hi_b[1], lo_b[2]:hi_b[2]], iterations=1)
     if U.sum() * vb3 < 0.05 * bead_um3:
         return empty
     lab, n = ndi.label(U)
@@ -504,15 +510,15 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     for k, sl in enumerate(ndi.find_objects(lab), start=1):
         if sl is None or sizes[k] < 0.05 * bead_um3:
             continue
-        centroid = (np.array(ndi.center_of_mass(lab[sl] == k)) + [s.start for s in sl]) * vb + ob
+        centroid = (np.array(ndi.center_of_mass(lab[sl] == k)) + [s.start for s in sl] + lo_b) * vb + ob
         if gtree is not None:
             hits = gtree.query_ball_point(centroid, 0.25 * radius_um)
             same = [h for h in hits if abs(sizes[k] - ghosts[h][1]) < 0.1 * ghosts[h][1] + 0.02 * bead_um3]
             if same:
                 seen.append(ghosts[same[0]])  # the first record: a slowly growing sliver is re-seeded in time
                 continue
-        k0 = np.maximum(np.array([s.start for s in sl]) * f - pad, 0)
-        k1 = np.minimum(np.array([s.stop for s in sl]) * f + pad, img.shape)
+        k0 = np.maximum((np.array([s.start for s in sl]) + lo_b) * f - pad, 0)
+        k1 = np.minimum((np.array([s.stop for s in sl]) + lo_b) * f + pad, img.shape)
         box = tuple(slice(a, b) for a, b in zip(k0, k1))
         o_box = tuple(org + k0 * vox)
         Pbox = model_image(tuple(k1 - k0), centres, radii, voxel_um=voxel_um, origin_um=o_box,

@@ -1,8 +1,10 @@
 """Refine bead centres in 3D by least squares on the blurred-sphere image model.
 
 Each bead is fitted on its own voxels (a ball of radius R + 4 sigma around its
-centre) with its neighbours held at their current estimates; a few Jacobi
-sweeps over all beads converge the coupled problem.  Per bead the parameters
+centre) with its neighbours held at their current estimates; a few sweeps over
+all beads converge the coupled problem (Gauss-Seidel by colour classes of the
+neighbour graph: beads of one colour are fitted in parallel against the latest
+fits of the others).  Per bead the parameters
 are the centre (z, y, x), the radius R and a local intensity model
 ``a + (b0 + b1 t)`` (dark level, fluid level and its linear change with height,
 which absorbs depth attenuation and bleaching).  Uncertainties come from the
@@ -16,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "model_image", "image_noise",
+__all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "colour_classes", "model_image", "image_noise",
            "wall_darkness"]
 
 
@@ -35,6 +37,24 @@ def effective_sigmas(psf_sigma_um, voxel_um) -> tuple[float, float]:
     sz, sxy = (float(v) for v in psf_sigma_um)
     dz, dy, dx = (float(v) for v in voxel_um)
     return (math.sqrt(sxy**2 + (dy * dx) / 12.0), math.sqrt(sz**2 + dz**2 / 12.0))
+
+
+def colour_classes(nb_ptr, nb_idx, active) -> list:
+    """Greedy colouring of the active beads' neighbour graph: masks of beads that share no neighbour edge.
+
+    Beads are coloured in index order with the smallest colour none of their
+    neighbours has, so the classes (and every sweep built on them) are
+    deterministic.
+    """
+    n = len(active)
+    colour = np.full(n, -1, np.int64)
+    for k in np.flatnonzero(active):
+        used = {int(c) for c in colour[nb_idx[nb_ptr[k]:nb_ptr[k + 1]]] if c >= 0}
+        c = 0
+        while c in used:
+            c += 1
+        colour[k] = c
+    return [colour == c for c in range(int(colour.max()) + 1)] if n and colour.max() >= 0 else []
 
 
 def neighbour_lists(centres, radii, pad):
@@ -212,7 +232,8 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
                  n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
                  active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
                  inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0, max_sweeps: int | None = None,
-                 settle_sigma: float = 0.0, max_radius_um: float | None = None) -> RefineResult:
+                 settle_sigma: float = 0.0, max_radius_um: float | None = None,
+                 gauss_seidel: bool = True) -> RefineResult:
     """Least-squares refinement of bead centres and radii in one stack.
 
     Parameters
@@ -273,6 +294,11 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         (the step's squared length in units of its covariance) falls below
         ``tol``: the step is then about ``sqrt(tol)`` standard errors or less.
         0 iterates to ``n_iter`` or a 1e-3-voxel step.
+    gauss_seidel : bool
+        Sweep colour by colour (beads of one colour share no neighbour), each
+        colour fitted against the latest fits of the others (default); False
+        fits all beads against the previous sweep's (Jacobi).  Either way the
+        result does not depend on the number of threads.
     max_radius_um : float, optional
         Radii are kept below this (a seed that is no bead -- a cut sliver, a
         jumped bead's old place -- can otherwise grow its radius, and with it
@@ -305,6 +331,7 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     lv = _initial_levels(img, centres, radii, origin, voxel) if levels is None else np.array(levels, np.float64)
     act = np.ones(n, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     p = np.empty((n, K.NPAR))
+    p[:, :3], p[:, 3], p[:, 4:] = centres, radii, lv   # beads never fitted keep their input
     cov = np.zeros((n, K.NPAR, K.NPAR))
     stats = np.zeros((n, 4))
     v0, v1 = image_noise(img) if noise is None else (float(noise[0]), float(noise[1]))
@@ -328,26 +355,39 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     while True:
         nb_ptr, nb_idx = neighbour_lists(centres, radii, 0.5 * (1.25 * pad + blur_reach + slack))
         before = centres.copy()  # (with one bead the slices of p below are views of p)
-        K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, cur, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
-                    n_iter, free, float(inner_exclusion), v0, v1, int(stride), float(tol), r_cap, p, cov, stats)
-        centres = np.ascontiguousarray(p[:, :3])
-        radii = np.ascontiguousarray(p[:, 3])
-        lv = np.ascontiguousarray(p[:, 4:])
+        colours = colour_classes(nb_ptr, nb_idx, cur) if gauss_seidel else [cur]
+        order = np.zeros(n, np.int64)
+        for c, act_c in enumerate(colours):
+            order[act_c] = c
+        for act_c in colours:
+            # beads of one colour share no neighbour: fitted together (in parallel), each sees the latest fits
+            # of the colours before it (Gauss-Seidel by colour: the result does not depend on the thread count)
+            K.fit_beads(img, wall_dark, origin, voxel, centres, radii, lv, act_c, nb_ptr, nb_idx, sxy, sz, pad_z,
+                        pad_xy, n_iter, free, float(inner_exclusion), v0, v1, int(stride), float(tol), r_cap, p, cov,
+                        stats)
+            centres = np.ascontiguousarray(p[:, :3])
+            radii = np.ascontiguousarray(p[:, 3])
+            lv = np.ascontiguousarray(p[:, 4:])
         done += 1
         if done >= n_max:
             break
         if done >= n_min:
-            # Jacobi sweeps contract slowly where neighbours moved far (a flowing surface layer: 3.7 um of error
-            # after one sweep, 0.45 after four, 0.21 after six): go on with the beads that still move by more
-            # than settle_sigma of their standard error, and with their neighbours (whose models just changed)
+            # sweeps contract slowly where neighbours moved far (a flowing surface layer, Jacobi: 3.7 um of error
+            # after one sweep, 0.45 after four, 0.21 after six): a bead is fitted again when a neighbour that was
+            # fitted after it in this sweep (a later colour; in a Jacobi sweep any neighbour) moved by more than
+            # settle_sigma of its standard error -- its own fit saw that neighbour where it was before --
             sig = np.sqrt(np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :3], 0.0, None))
-            unsettled = cur & (np.abs(centres - before) > settle_sigma * np.maximum(sig, 1e-12)).any(axis=1)
-            if not unsettled.any():
+            moved = cur & (np.abs(centres - before) > settle_sigma * np.maximum(sig, 1e-12)).any(axis=1)
+            if not moved.any():
                 break
-            nxt = unsettled.copy()
-            for k in np.flatnonzero(unsettled):
-                nxt[nb_idx[nb_ptr[k]:nb_ptr[k + 1]]] = True
+            # ... and a moved bead whose own Gauss-Newton iterations ran out (it has not converged yet)
+            nxt = moved & (stats[:, 3] >= n_iter)
+            for j in np.flatnonzero(moved):
+                nb = nb_idx[nb_ptr[j]:nb_ptr[j + 1]]
+                nxt[nb[order[nb] <= order[j]] if gauss_seidel else nb] = True
             cur = nxt & act
+            if not cur.any():
+                break
     var = np.clip(np.diagonal(cov, axis1=1, axis2=2)[:, :4], 0.0, None)
     with np.errstate(invalid="ignore"):
         rms = np.sqrt(np.where(stats[:, 1] > 0, stats[:, 0] / np.maximum(stats[:, 1], 1), np.nan))  # in noise sd

@@ -138,3 +138,33 @@ def test_two_fits_on_one_bead_keep_one():
     np.testing.assert_array_equal(_not_duplicate(res, keep, R), [False, True, True])        # smaller residual stays
     np.testing.assert_array_equal(_not_duplicate(res, keep, R, prefer=np.array([True, False, True])),
                                   [True, False, True])                                     # the tracked bead stays
+
+
+def test_colour_classes_are_independent_and_cover_the_active_beads():
+    from tracking.refine import colour_classes, neighbour_lists
+
+    c = _cluster(np.random.default_rng(0))
+    ptr, idx = neighbour_lists(c, np.full(len(c), R), 60.0)
+    active = np.array([True, True, True, False, True])
+    classes = colour_classes(ptr, idx, active)
+    np.testing.assert_array_equal(np.sum(classes, axis=0), active.astype(int))   # every active bead once
+    for cls in classes:
+        for k in np.flatnonzero(cls):
+            assert not cls[idx[ptr[k]:ptr[k + 1]]].any()                         # no neighbour shares its colour
+
+
+def test_colour_and_jacobi_sweeps_reach_the_same_centres():
+    """Touching beads started 6 um off: sweeping colour by colour and sweeping all at once (Jacobi) converge
+    to the same fixed point (0.16 um from the truth here: the image clips where two blurred beads overlap
+    to more than full darkness, the fitted model adds them)."""
+    rng = np.random.default_rng(4)
+    c = _cluster(rng)
+    shape, origin = (70, 130, 170), (-200.0, 0.0, 0.0)
+    img = _image(c, np.full(len(c), R), shape, origin)
+    start = c + rng.normal(0, 6.0, c.shape)
+    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, noise=(4.0, 2.0), n_sweeps=16)
+    gs = refine_stack(img, start, np.full(len(c), R), **kw)
+    jac = refine_stack(img, start, np.full(len(c), R), gauss_seidel=False, **kw)
+    assert np.abs(gs.centres - c).max() < 0.3 and np.abs(start - c).max() > 6.0
+    np.testing.assert_allclose(gs.centres, jac.centres, atol=2e-3)
+    np.testing.assert_allclose(gs.radii, jac.radii, atol=2e-3)
