@@ -44,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--box", type=float, default=32.0, help="floor side L in R (default 32)")
     p.add_argument("--step", type=float, default=None, help="redeposition step in R (default 0.02)")
     p.add_argument("--noise", type=float, default=None,
-                   help="relative random perturbation of each move (default 0)")
+                   help="relative random perturbation of each move (default 0.01; 0: a deterministic tap map)")
     p.add_argument("--inhibit-jumps", action="store_true", help="apply the PRL's jump inhibition")
     p.add_argument("--max-sweeps", type=int, default=5000, help="sweep cap per tap (default 5000)")
     p.add_argument("--skin", type=float, default=None,

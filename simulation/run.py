@@ -66,8 +66,10 @@ MODEL_CHOICES = {
     "jumps": "net per-tap displacement > threshold (D) with dz < 0; jumps_025_bulk: pre-tap centre in "
              "the bulk slab",
     "calibration": ("step 0.02 R = eps D / 5 at eps 0.05 (several steps per dilation gap; results "
-                    "depend on it: not converged in step); noise 0 because any noise >= 0.1 makes "
-                    "the per-tap displacement 3-10x the PRL's 0.0038 D; the jump count was not "
+                    "depend on it: not converged in step); noise 0.01: noise 0 makes the tap a "
+                    "deterministic map that freezes after 2000-4000 taps (median displacement exactly 0), "
+                    "0.01 keeps the packing moving with the PRL's early displacement, while any noise >= 0.1 "
+                    "makes the per-tap displacement 3-10x the PRL's 0.0038 D; the jump count was not "
                     "tuned (see simulation.tap docstring for the measured table)"),
 }
 

@@ -43,8 +43,8 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   would take the sphere beyond d*_i downwards is refused and the sphere is
   frozen where it is for the rest of the tap (an obstacle for the others).
 
-Calibration (free parameters: step s, noise; fixed once: s = 0.02 R, noise = 0)
------------------------------------------------------------------------------
+Calibration (free parameters: step s, noise; fixed: s = 0.02 R, noise = 0.01)
+----------------------------------------------------------------------------
 Measured at N = 4096, L = 32 R, eps = 0.05, seed 1, 250 taps each, on the
 project's 2-core machine (Dec 2026).  dPhi: bulk Phi rise over the 250 taps;
 disp: mean per-tap |dr| (D); jumps: net per-tap displacement > 0.25 D with
@@ -64,10 +64,23 @@ dz < 0, anywhere (bulk: pre-tap centre in the bulk slab)::
 spread they show, ~+-20% in jumps and a factor 2 in dPhi, is the chaotic
 sample-to-sample scatter of one run.)  Choices and reasons:
 
-* noise = 0: the only target that constrains it without being the jump
-  count is the cage displacement, 0.0038 D per tap in the PRL; noise = 0
-  gives 0.004-0.007 D, and any noise >= 0.1 raises it 3-10 fold (and the
-  jumps with it).
+* noise = 0.01 (session 4; it was 0): the only target that constrains it
+  without being the jump count is the cage displacement, 0.0038 D per tap
+  in the PRL, and how it evolves.  noise = 0 gives 0.004-0.007 D early but
+  freezes (below): from tap ~2000 the median displacement is exactly 0, so
+  "a displacement that shrinks as Phi grows" and the final-Phi comparison
+  both fail.  noise >= 0.1 raises the displacement 3-10 fold (and the jumps
+  with it).  noise = 0.01 (a random offset inside a ball of 1 % of the step
+  per move) keeps the early displacement (0.0054 D in taps 1-100, 0.0038 D
+  in 101-250) and never freezes: full run N = 4096, eps = 0.05, seed 0
+  (``tapjump simulate --noise 0.01``, Dec 2026): mean displacement 0.0031,
+  0.0027, 0.0023, 0.0021 D over taps 251-1000, 1001-2000, 2001-4000,
+  4001-5000 while bulk Phi rises 0.5520 (tap 0; 0.5511 at tap 11) -> 0.5666
+  -> 0.5725 -> 0.5777 -> 0.5800.  Its initial packing (the gas settled with
+  the same noise) is looser than noise 0's (Phi_0 0.5520 vs 0.5632), so Phi
+  now rises from Phi_0 instead of first falling 0.5632 -> 0.5566.  It does
+  not reduce the jumps (1738 >= 0.25 D by tap 5000, 19 % in taps 1-250):
+  without a freeze the surface and the bulk keep jumping.
 * s = 0.02 R: one fifth of the largest gap the dilation opens between two
   touching spheres (eps D = 0.1 R at eps = 0.05), so that the collective fall
   is resolved in several steps per gap.  The results are *not* converged in
@@ -79,7 +92,7 @@ sample-to-sample scatter of one run.)  Choices and reasons:
 
 Measured behaviour of these choices (Dec 2026, the 2-core machine):
 
-* noise = 0 makes the tap a deterministic map, and the packing becomes its
+* noise = 0 (``--noise 0``) makes the tap a deterministic map, and the packing becomes its
   fixed point after 2000-4000 taps at N = 4096 (median per-tap displacement
   exactly 0, mean ~5e-5 D from a few surface spheres).  It is not jamming:
   the frozen packing of the full seed-0 run (tap 10000), tapped with exact
@@ -138,7 +151,7 @@ class SimConfig:
     seed: int = 0
     box: float = 32.0
     step: float = 0.02
-    noise: float = 0.0
+    noise: float = 0.01
     inhibit_jumps: bool = False
     inhibit_layer: float = 2.0
     inhibit_p_at_R: float = 1e-6

@@ -70,9 +70,15 @@ class Score:
 def _ks_pixel_locking(found_frac, true_frac):
     from scipy.stats import ks_2samp
 
+    import warnings
+
     if len(found_frac) < 5:
         return math.nan, math.nan
-    res = ks_2samp(found_frac, true_frac)
+    with warnings.catch_warnings():
+        # scipy falls back to the asymptotic p-value when the exact one does not converge, and says so:
+        # the fallback is the answer wanted here (it raised under pytest's warnings-as-errors)
+        warnings.filterwarnings("ignore", "ks_2samp: Exact calculation unsuccessful", RuntimeWarning)
+        res = ks_2samp(found_frac, true_frac)
     return float(res.statistic), float(res.pvalue)
 
 
