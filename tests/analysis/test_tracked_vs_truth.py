@@ -37,8 +37,10 @@ def tracked(tmp_path_factory):
     from tracking import TrackConfig, track
 
     root = tmp_path_factory.mktemp("analysis_e2e")
-    run = simulate(SimConfig(n=96, box=8.0, taps=8, eps=0.08, seed=4, checkpoint_every=100), root / "run",
-                   progress=False)
+    # the scene is pinned to the deterministic tap map (noise 0, the default until session 4): this seed's
+    # 8 taps then hold the jumps the jump-statistics assertions need
+    run = simulate(SimConfig(n=96, box=8.0, taps=8, eps=0.08, seed=4, noise=0.0, checkpoint_every=100),
+                   root / "run", progress=False)
     p = RenderParams.preset("realistic", container_diameter_um=None, voxel_um=VOX)
     seq_dir = render_sequence(run, root / "seq", params=p)
     track(open_sequence(seq_dir), root / "trk", config=TrackConfig(psf_sigma_um=(p.psf_sigma_z_um, p.psf_sigma_xy_um)),
