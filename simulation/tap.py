@@ -73,13 +73,14 @@ sample-to-sample scatter of one run.)  Choices and reasons:
   with it).  noise = 0.01 (a random offset inside a ball of 1 % of the step
   per move) keeps the early displacement (0.0054 D in taps 1-100, 0.0038 D
   in 101-250) and never freezes: full run N = 4096, eps = 0.05, seed 0
-  (``tapjump simulate --noise 0.01``, Dec 2026): mean displacement 0.0031,
-  0.0027, 0.0023, 0.0021 D over taps 251-1000, 1001-2000, 2001-4000,
-  4001-5000 while bulk Phi rises 0.5520 (tap 0; 0.5511 at tap 11) -> 0.5666
-  -> 0.5725 -> 0.5777 -> 0.5800.  Its initial packing (the gas settled with
+  (``tapjump simulate --noise 0.01``, 10^4 taps, Dec 2026): mean displacement
+  0.0031, 0.0027, 0.0023, 0.0019, 0.0017 D over taps 251-1000, 1001-2000,
+  2001-4000, 4001-7000, 7001-10000 while bulk Phi rises 0.5520 (tap 0; 0.5511
+  at tap 11) -> 0.5666 -> 0.5725 -> 0.5777 -> 0.5821 -> 0.5849; with
+  inhibition 12 jumps and the same final Phi (one seed).  Its initial packing (the gas settled with
   the same noise) is looser than noise 0's (Phi_0 0.5520 vs 0.5632), so Phi
   now rises from Phi_0 instead of first falling 0.5632 -> 0.5566.  It does
-  not reduce the jumps (1738 >= 0.25 D by tap 5000, 19 % in taps 1-250):
+  not reduce the jumps (2497 >= 0.25 D in 10^4 taps, 13 % in taps 1-250):
   without a freeze the surface and the bulk keep jumping.
 * s = 0.02 R: one fifth of the largest gap the dilation opens between two
   touching spheres (eps D = 0.1 R at eps = 0.05), so that the collective fall
