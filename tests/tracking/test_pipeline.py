@@ -147,3 +147,22 @@ def test_estimate_psf_recovers_the_widths_of_a_model_stack(psf):
     sz, sxy = estimate_psf(img, start, np.full(len(c), R + 4.0), voxel_um=VOX, origin_um=(0.0, 0.0, 0.0),
                            noise=(16.0, 2.0))
     assert sz == pytest.approx(psf[0], rel=0.04) and sxy == pytest.approx(psf[1], rel=0.04)
+
+
+def test_a_stage_shift_is_registered_and_the_beads_followed(tmp_path):
+    """The whole field moves 96 um in y and 84 um in x before tap 2 (8 and 7 voxels): the registration (on
+    block means) measures it, the warm start carries the beads along, links and positions stay right."""
+    traj = _scene(seed=3, jump_tap=99)
+    shift = np.array([0.0, 96.0, 84.0])
+    traj = [c + (shift if t >= 2 else 0.0) for t, c in enumerate(traj)]
+    seq = _write(tmp_path, traj, seed=3)
+    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False)
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    got = np.array([[t[f"shift_{a}_um"] for a in "zyx"] for t in run["taps"]])
+    np.testing.assert_allclose(got[2], shift, atol=6.0)             # within half a voxel
+    assert np.abs(got[[1, 3]]).max() < 6.0                          # no shift where there was none
+    pos = res.positions
+    assert pos.particle.nunique() == 8 and (pos.groupby("particle").tap.nunique() == 4).all()
+    err = _matched_errors(pos, traj)
+    assert np.sqrt((err**2).mean(axis=0)).max() < 0.6
+    assert len(res.jumps) == 0
