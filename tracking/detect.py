@@ -21,6 +21,15 @@ __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container",
            "bin_factors", "block_mean", "block_normalised"]
 
 
+#: pixel types the numba kernels take as they are; others (float16, bool, ...) are converted to float32 first
+_KERNEL_DTYPES = (np.uint8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64)
+
+
+def _kernel_input(a):
+    a = np.asarray(a)
+    return a if a.dtype in _KERNEL_DTYPES else a.astype(np.float32)
+
+
 @dataclass
 class Levels:
     """Per-slice dark and fluid levels of a stack (ADU), lowest slice first."""
@@ -59,7 +68,8 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
 
         ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
         means = np.empty((img.shape[0], ny // b, nx // b), np.float64)
-        K.block_mean_norm(img[:, :ny, :nx], 1, b, b, np.zeros(img.shape[0]), np.ones(img.shape[0]), means)
+        K.block_mean_norm(_kernel_input(img[:, :ny, :nx]), 1, b, b, np.zeros(img.shape[0]), np.ones(img.shape[0]),
+                          means)
         img = means
         if inside is not None:
             inside = inside[:ny, :nx].reshape(ny // b, b, nx // b, b).all(axis=(1, 3))
@@ -90,7 +100,7 @@ def normalise(image, levels: Levels) -> np.ndarray:
 
     img = image[None] if image.ndim == 2 else image
     out = np.empty(img.shape, np.float32)
-    K.normalise_slices(img, np.asarray(levels.dark, np.float64),
+    K.normalise_slices(_kernel_input(img), np.asarray(levels.dark, np.float64),
                        1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
     return out[0] if image.ndim == 2 else out
 
@@ -102,7 +112,7 @@ def block_normalised(image, levels: Levels, factors) -> np.ndarray:
     img = image[None] if image.ndim == 2 else image
     f = (1,) * (3 - len(factors)) + tuple(int(v) for v in factors)[-3:]
     out = np.empty(tuple(-(-n // b) for n, b in zip(img.shape, f)), np.float32)
-    K.block_mean_norm(img, f[0], f[1], f[2], np.asarray(levels.dark, np.float64),
+    K.block_mean_norm(_kernel_input(img), f[0], f[1], f[2], np.asarray(levels.dark, np.float64),
                       1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
     return out[0] if image.ndim == 2 else out
 
@@ -278,7 +288,7 @@ def block_mean(arr, factors):
         from . import _kernels as K
 
         out = np.empty(tuple(-(-n // b) for n, b in zip(a.shape, f)), np.float32)
-        K.block_mean_norm(a, f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
+        K.block_mean_norm(_kernel_input(a), f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
         return out
     pad = [(0, (-n) % b) for n, b in zip(a.shape, f)]
     if any(p[1] for p in pad):

@@ -93,6 +93,9 @@ def test_block_means_of_the_normalised_stack_match_numpy():
     want = pad.reshape(4, 2, 7, 3, 8, 3).mean(axis=(1, 3, 5))
     np.testing.assert_allclose(block_normalised(img, lv, (2, 3, 3)), want, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(block_mean(ref, (2, 3, 3)), want, rtol=1e-6, atol=1e-6)
+    # pixel types the kernels are not compiled for are converted (a float16 TIFF reads as float16)
+    np.testing.assert_allclose(normalise(img.astype(np.float16), lv), normalise(img, lv), rtol=2e-3, atol=2e-3)
+    np.testing.assert_allclose(block_normalised(img.astype(np.float16), lv, (2, 3, 3)), want, rtol=2e-3, atol=2e-3)
 
 
 def test_container_wall_is_found_and_absent_wall_skipped():
