@@ -569,44 +569,31 @@ def _edt_line(f, w2, d, v, zb):
 
 
 @njit(cache=True, parallel=True)
+def _edt_pass(a, w2, root):
+    """One separable pass in place along ``a``'s last axis (lines in parallel over its first); ``root``: sqrt."""
+    n0, n1, n2 = a.shape
+    for p in prange(n0):
+        f = np.empty(n2)
+        d = np.empty(n2)
+        v = np.empty(n2, np.int64)
+        zb = np.empty(n2 + 1)
+        for q in range(n1):
+            for r in range(n2):
+                f[r] = a[p, q, r]
+            _edt_line(f, w2, d, v, zb)
+            for r in range(n2):
+                a[p, q, r] = math.sqrt(d[r]) if root else d[r]
+
+
 def distance_transform(mask, sz, sy, sx, out):
     """Euclidean distance (sampling sz, sy, sx) from each True voxel of ``mask`` to the nearest False one.
 
-    Exact separable transform (three 1D lower-envelope passes); False voxels
-    get 0.  As :func:`scipy.ndimage.distance_transform_edt`, the array's
-    border is not background: a voxel's distance is to False voxels inside.
+    Exact separable transform (three 1D lower-envelope passes, along x, y and
+    z through transposed views of ``out``); False voxels get 0.  As
+    :func:`scipy.ndimage.distance_transform_edt`, the array's border is not
+    background: a voxel's distance is to False voxels inside.
     """
-    nz, ny, nx = mask.shape
-    for kk in prange(nz):
-        f = np.empty(nx)
-        d = np.empty(nx)
-        v = np.empty(nx, np.int64)
-        zb = np.empty(nx + 1)
-        for jj in range(ny):
-            for ii in range(nx):
-                f[ii] = np.inf if mask[kk, jj, ii] else 0.0
-            _edt_line(f, sx * sx, d, v, zb)
-            for ii in range(nx):
-                out[kk, jj, ii] = d[ii]
-    for kk in prange(nz):
-        f = np.empty(ny)
-        d = np.empty(ny)
-        v = np.empty(ny, np.int64)
-        zb = np.empty(ny + 1)
-        for ii in range(nx):
-            for jj in range(ny):
-                f[jj] = out[kk, jj, ii]
-            _edt_line(f, sy * sy, d, v, zb)
-            for jj in range(ny):
-                out[kk, jj, ii] = d[jj]
-    for jj in prange(ny):
-        f = np.empty(nz)
-        d = np.empty(nz)
-        v = np.empty(nz, np.int64)
-        zb = np.empty(nz + 1)
-        for ii in range(nx):
-            for kk in range(nz):
-                f[kk] = out[kk, jj, ii]
-            _edt_line(f, sz * sz, d, v, zb)
-            for kk in range(nz):
-                out[kk, jj, ii] = math.sqrt(d[kk])
+    out[...] = np.where(mask, np.inf, 0.0)
+    _edt_pass(out, sx * sx, False)
+    _edt_pass(out.transpose((0, 2, 1)), sy * sy, False)
+    _edt_pass(out.transpose((1, 2, 0)), sz * sz, True)

@@ -495,9 +495,9 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     if U.sum() * vb3 < 0.05 * bead_um3:
         return empty
     # the opening and the labels on the bounding box of the candidates (plus one empty cell: the same result)
-    lo_b = np.array([np.flatnonzero(U.any(axis=tuple(a for a in range(3) if a != ax))).min() for ax in range(3)])
-    hi_b = np.array([np.flatnonzero(U.any(axis=tuple(a for a in range(3) if a != ax))).max() for ax in range(3)])
-    lo_b, hi_b = np.maximum(lo_b - 1, 0), np.minimum(hi_b + 2, U.shape)
+    occupied = [np.flatnonzero(U.any(axis=tuple(a for a in range(3) if a != ax))) for ax in range(3)]
+    lo_b = np.maximum(np.array([o.min() for o in occupied]) - 1, 0)
+    hi_b = np.minimum(np.array([o.max() for o in occupied]) + 2, U.shape)
     U = ndi.binary_opening(U[lo_b[0]:hi_b[0], lo_b[1]:hi_b[1], lo_b[2]:hi_b[2]], iterations=1)
     if U.sum() * vb3 < 0.05 * bead_um3:
         return empty
