@@ -14,8 +14,14 @@ def _track(args) -> int:
     seq = open_sequence(args.seq, voxel_um=args.voxel_um, diameter_um=args.diameter_um, channel=args.channel,
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
+    fit_bin = args.fit_bin or (1, 1, 1)
+    if fit_bin == "auto":
+        from .refine import auto_fit_bin
+
+        fit_bin = auto_fit_bin(0.5 * (args.diameter_um or seq.diameter_um or 600.0), seq.voxel_um)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
-                      warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um)
+                      warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um,
+                      fit_bin=fit_bin)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
     if args.plot and len(res.positions):
         from .plots import overlay_slices
@@ -38,6 +44,21 @@ def _jumps(args) -> int:
     j = rerun_jumps(args.dir, jump_ratio=args.ratio, jump_min_D=args.threshold, cage_min_change=args.cage)
     print(f"{len(j)} jumps; wrote {args.dir}/jumps.parquet")
     return 0
+
+
+def _ints(n, auto=False):
+    def parse(text):
+        if auto and text.strip().lower() == "auto":
+            return "auto"
+        try:
+            vals = [int(v) for v in text.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated whole numbers") from None
+        if len(vals) != n:
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated whole numbers")
+        return tuple(vals)
+
+    return parse
 
 
 def _floats(n):
@@ -69,6 +90,10 @@ def register(sub) -> None:
     p.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
                         "default 1)")
+    p.add_argument("--fit-bin", type=_ints(3, auto=True), metavar="BZ,BY,BX",
+                   help="refine on block means of BZ x BY x BX voxels, or 'auto' (blocks of ~R/6: 2,4,4 for 600 "
+                        "um beads on 24x12x12 um voxels): every photon kept, ~30x faster refinement, errors "
+                        "~1.5-2x the default's (default 1,1,1)")
     p.add_argument("--floor-um", type=float, metavar="Z",
                    help="single sections: height of the container floor in the image frame, µm (no bead centre "
                         "lies below Z + R, which decides the side of the deep beads); default: the sequence's "

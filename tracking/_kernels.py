@@ -425,6 +425,49 @@ def render_model(shape, origin, voxel, centres, radii, sxy, sz, pad, out):
 
 
 @njit(cache=True, parallel=True)
+def unexplained_mask(norm, origin, voxel, centres, radii, sxy, sz, wall_dark, dark_max, explained_min, out):
+    """Voxels dark in the image but not in the model: ``norm < dark_max`` and model darkness < ``explained_min``.
+
+    The model darkness is the container glass ``wall_dark`` (Y, X; or an empty
+    (0, 0) array) plus the blurred balls, summed in bead order as
+    :func:`render_model` does; a voxel stops being looked at once it is bright
+    or explained (darkness is never negative, so the partial sum decides), so
+    only the dark voxels near beads cost a profile.  ``out`` (Z, Y, X) bool.
+    """
+    nz, ny, nx = norm.shape
+    n = centres.shape[0]
+    reach = 5.0 * max(sxy, sz)
+    has_wall = wall_dark.shape[0] > 0
+    for kk in prange(nz):
+        z = origin[0] + kk * voxel[0]
+        acc = np.zeros((ny, nx))
+        for jj in range(ny):
+            for ii in range(nx):
+                out[kk, jj, ii] = norm[kk, jj, ii] < dark_max
+                if has_wall:
+                    acc[jj, ii] = wall_dark[jj, ii]
+                    if acc[jj, ii] >= explained_min:
+                        out[kk, jj, ii] = False
+        for j in range(n):
+            rr = radii[j] + reach
+            if abs(z - centres[j, 0]) >= rr:
+                continue
+            j0 = max(0, int(math.floor((centres[j, 1] - rr - origin[1]) / voxel[1])))
+            j1 = min(ny, int(math.ceil((centres[j, 1] + rr - origin[1]) / voxel[1])) + 1)
+            i0 = max(0, int(math.floor((centres[j, 2] - rr - origin[2]) / voxel[2])))
+            i1 = min(nx, int(math.ceil((centres[j, 2] + rr - origin[2]) / voxel[2])) + 1)
+            for jj in range(j0, j1):
+                y = origin[1] + jj * voxel[1]
+                for ii in range(i0, i1):
+                    if not out[kk, jj, ii]:
+                        continue
+                    x = origin[2] + ii * voxel[2]
+                    acc[jj, ii] += _ball_dark(z, y, x, j, centres, radii, sxy, sz, reach)
+                    if acc[jj, ii] >= explained_min:
+                        out[kk, jj, ii] = False
+
+
+@njit(cache=True, parallel=True)
 def slice_areas(norm, origin, voxel, seeds, radii, nb_ptr, nb_idx, pad, step, area, cy, cx):
     """Dark area and its centroid per bead and slice (stage 2: apparent radius r(z)).
 

@@ -85,6 +85,15 @@ class TrackConfig:
         errors and the reported uncertainties about ``stride`` times larger.
         1 (default) uses every voxel; 2-3 suit finely sampled stacks (beads of
         40 px and more) where speed matters more than the last factor in accuracy.
+        With ``fit_bin`` > 1 the stride applies to the block means, and stage 2
+        and the PSF fit sample every ``stride * max(fit_bin[1:])``-th row and column.
+    fit_bin : (int, int, int)
+        The 3D refinement fits block means of ``fit_bin`` voxels (z, y, x)
+        instead of single voxels (:func:`tracking.refine.fit_grid`): every photon
+        counts, at ``prod(fit_bin)`` times fewer model evaluations.  (2, 4, 4) on
+        the ``realistic`` scene (24 x 12 x 12 µm voxels, 600 µm beads): centre
+        errors 1.2x those of (1, 1, 1) at 1/29 of the fit time, against 3.5x for
+        ``stride`` 4.  Blocks should stay well below the bead radius (<= R/6).
     z_floor_um : float or None
         Height of the container floor in the image frame, µm (single sections only: a section does
         not show the floor, and no bead centre lies below ``z_floor_um + R``, which decides the
@@ -113,6 +122,7 @@ class TrackConfig:
     settle_sigma: float = 1.0
     stride: int = 1
     z_floor_um: float | None = None
+    fit_bin: tuple[int, int, int] = (1, 1, 1)
 
     def __post_init__(self):
         def positive(name, allow_none=False):
@@ -136,6 +146,10 @@ class TrackConfig:
         if self.z_floor_um is not None and not (isinstance(self.z_floor_um, (int, float))
                                                 and math.isfinite(self.z_floor_um)):
             raise ParameterError(f"z_floor_um={self.z_floor_um!r} must be a finite height in µm (or None)")
+        fb = tuple(self.fit_bin) if isinstance(self.fit_bin, (tuple, list)) else ()
+        if len(fb) != 3 or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 for b in fb):
+            raise ParameterError(f"fit_bin={self.fit_bin!r} must be three integers >= 1 (z, y, x), e.g. (2, 4, 4)")
+        object.__setattr__(self, "fit_bin", fb)
         if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0 or self.settle_sigma < 0:
             raise ParameterError("jump_min_D, memory, cage_min_change and settle_sigma must be >= 0")
 
@@ -146,6 +160,7 @@ class TrackConfig:
         d = dataclasses.asdict(self)
         if d["psf_sigma_um"] is not None:
             d["psf_sigma_um"] = list(d["psf_sigma_um"])
+        d["fit_bin"] = list(d["fit_bin"])
         return d
 
     @classmethod
@@ -157,6 +172,8 @@ class TrackConfig:
         d = dict(d)
         if d.get("psf_sigma_um") is not None:
             d["psf_sigma_um"] = tuple(d["psf_sigma_um"])
+        if d.get("fit_bin") is not None:
+            d["fit_bin"] = tuple(d["fit_bin"])
         return cls(**d)
 
     def to_json(self) -> str:

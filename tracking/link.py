@@ -17,12 +17,24 @@ import warnings
 import numpy as np
 import pandas as pd
 
-__all__ = ["register_shift", "link_taps", "layer_drift"]
+__all__ = ["register_shift", "phase_spectrum", "link_taps", "layer_drift"]
 
 log = logging.getLogger(__name__)
 
 
-def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None) -> np.ndarray:
+def phase_spectrum(norm) -> np.ndarray:
+    """The Fourier transform of a normalised image (mean removed) that :func:`register_shift` correlates.
+
+    A sequence registers each tap against the previous one; keeping this
+    spectrum for the next tap saves one of the two forward transforms.
+    """
+    from scipy import fft
+
+    a = np.asarray(norm, np.float32)
+    return fft.rfftn(a - a.mean(), workers=-1)
+
+
+def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None, *, spectra=None) -> np.ndarray:
     """Rigid shift (z, y, x) in µm that maps the previous tap's image onto this one.
 
     Phase correlation of the normalised images, its peak searched within
@@ -36,12 +48,16 @@ def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None)
     Parameters
     ----------
     prev_norm, norm : ndarray
-        Normalised images (same shape) of the previous and this tap.
+        Normalised images (same shape) of the previous and this tap
+        (``prev_norm`` may be None when ``spectra`` holds its spectrum).
     voxel_um : sequence of float
         Voxel size per axis, micrometres.
     max_shift_um : float, optional
         Largest stage shift looked for along any axis, micrometres (default:
         any shift up to half the image).
+    spectra : (ndarray, ndarray), optional
+        :func:`phase_spectrum` of ``prev_norm`` and ``norm`` where the caller
+        has them (either may be None: computed here).
 
     Returns
     -------
@@ -50,17 +66,20 @@ def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None)
     """
     from scipy import fft
 
-    a = np.asarray(prev_norm, np.float32)
-    b = np.asarray(norm, np.float32)
+    fa, fb = spectra if spectra is not None else (None, None)
+    b = np.asarray(norm)
+    a = b if (prev_norm is None and fa is not None) else np.asarray(prev_norm)
     if a.shape != b.shape:
         raise ValueError(f"register_shift: images differ in shape {a.shape} vs {b.shape}")
     vox = np.asarray(voxel_um, float)[-a.ndim:]
-    fa = fft.rfftn(a - a.mean(), workers=-1)
-    fb = fft.rfftn(b - b.mean(), workers=-1)
+    fa = phase_spectrum(a) if fa is None else fa
+    fb = phase_spectrum(b) if fb is None else fb
+    if fa.shape != fb.shape:
+        raise ValueError(f"register_shift: spectra differ in shape {fa.shape} vs {fb.shape}")
     cross = fb * np.conj(fa)
     cross /= np.maximum(np.abs(cross), 1e-12 * np.abs(cross).max() + 1e-30)
     corr = fft.irfftn(cross, s=a.shape, workers=-1)
-    del fa, fb, cross
+    del cross
     n = np.asarray(a.shape)
     lim = n // 2 if max_shift_um is None else np.minimum(n // 2, np.floor(max_shift_um / vox).astype(int))
     # the search box around zero shift (indices wrap: negative shifts sit at the end of each axis)

@@ -19,7 +19,7 @@ import pandas as pd
 from .config import AccuracyWarning, TrackConfig
 from .detect import Container, find_container, find_floor, fluid_levels, level_block, normalise, seed_beads
 from .height import stack_heights
-from .refine import effective_sigmas, model_image, refine_stack
+from .refine import effective_sigmas, fit_grid, model_image, refine_stack
 
 __all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "accuracy_warnings", "BEAD_COLUMNS"]
 
@@ -55,6 +55,7 @@ class TapResult:
     skipped_fraction: float = 0.0   # fraction of the cold-tap work a warm tap did not do
     scene: SceneInfo = field(default_factory=SceneInfo)
     timings: dict = field(default_factory=dict)  # seconds per stage
+    levels: object = None           # the tap's Levels (dark and fluid level per slice)
 
 
 def _grid(shape, origin, voxel):
@@ -224,7 +225,7 @@ def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=
 
 
 def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig, prev: pd.DataFrame | None = None,
-                 scene: SceneInfo | None = None) -> TapResult:
+                 scene: SceneInfo | None = None, levels=None, coarse=None) -> TapResult:
     """Find and refine every bead of one (Z, Y, X) stack.
 
     Parameters
@@ -240,6 +241,12 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         Beads of the previous tap (columns of :data:`BEAD_COLUMNS`); enables the warm start.
     scene : SceneInfo, optional
         Container, floor and PSF found on an earlier tap.
+    levels : Levels, optional
+        This stack's fluid levels (:func:`~tracking.detect.fluid_levels` inside
+        the scene's container) where the caller has them.
+    coarse : ndarray, optional
+        ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``
+        where the caller has it (the pipeline registers taps on it).
 
     Returns
     -------
@@ -265,7 +272,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
     inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
               if scene.container is not None else None)
-    lv = fluid_levels(img, inside=inside, block=level_block(radius_um, voxel_um))
+    lv = fluid_levels(img, inside=inside, block=level_block(radius_um, voxel_um)) if levels is None else levels
     # a warm tap needs the normalised image only on block means (the search for unexplained darkness) and
     # around new beads: the full-resolution copy is made only when it is needed
     norm = normalise(img, lv) if cold else None
@@ -281,23 +288,34 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
     wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
     sxy0, sz0 = effective_sigmas(psf or (voxel_um[0], voxel_um[2]), voxel_um)
+    # the refinement fits block means of config.fit_bin voxels (made once per tap); stage 2 and the PSF fit
+    # sample every step2-th row and column
+    step2 = int(config.stride) * max(int(b) for b in config.fit_bin[1:])
+    grid_cache = []
+
+    def grid():
+        if not grid_cache:
+            grid_cache.append(fit_grid(img, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
+                                       factors=config.fit_bin))
+        return grid_cache[0]
 
     if cold:
         seeds, peak = seed_beads(norm, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
                                  inside=inside, min_fraction=config.min_visible)
         lap("seeds")
         if len(seeds) == 0:
-            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene, timings=timings)
+            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene, timings=timings, levels=lv)
         centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                                 sigma_z_um=sz0, pad_um=3 * sxy0, step=config.stride)
+                                                 sigma_z_um=sz0, pad_um=3 * sxy0, step=step2)
         lap("heights")
         if psf is None:
             psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
-                               stride=config.stride)
+                               stride=step2)
         scene.psf_sigma_um = tuple(psf)
         lap("psf")
-        res = refine_stack(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf,
-                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=scene.noise, wall=wall,
+        g = grid()
+        res = refine_stack(g.image, centres, radii, voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf,
+                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=g.noise, wall=wall,
                            stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
                            max_radius_um=_R_CAP * radius_um)
         keep = _plausible(res, radius_um, lo, hi)
@@ -305,17 +323,19 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
         lap("refine")
         accuracy_warnings(img, df, radius_um=radius_um, voxel_um=voxel_um, psf_sigma_um=psf, noise=scene.noise)
-        return TapResult(df, "cold", n_refit=len(seeds), scene=scene, timings=timings)
+        return TapResult(df, "cold", n_refit=len(seeds), scene=scene, timings=timings, levels=lv)
 
     # ---- warm start: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained
     psf, noise = scene.psf_sigma_um, scene.noise
     c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
-    kw = dict(voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=noise, wall=wall,
-              stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
+    g = grid()
+    fimg = g.image
+    kw = dict(voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=g.noise,
+              wall=wall, stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
               max_radius_um=_R_CAP * radius_um)
-    res = refine_stack(img, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
+    res = refine_stack(fimg, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
     lap("warm_refine")
 
@@ -336,7 +356,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         start = np.where(plausible[:, None], res.centres, c0)
         start_r = np.where(plausible, res.radii, r0)
         near = _around(start, suspicious, 2.2 * radius_um)
-        res2 = refine_stack(img, start, start_r, n_sweeps=2, active=near, levels=res.levels, **kw)
+        res2 = refine_stack(fimg, start, start_r, n_sweeps=2, active=near, levels=res.levels, **kw)
         _keep_frozen_stats(res2, res, near)
         res = res2
         n_refit += int(near.sum())
@@ -349,7 +369,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     # unexplained dark matter: dark in the image, not dark in the model of the kept beads
     seeds, owner, regions, seen = _unexplained_seeds(
         img, lv, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-        psf_sigma_um=psf, wall=wall, min_fraction=config.min_visible, ghosts=scene.ghosts)
+        psf_sigma_um=psf, wall=wall, min_fraction=config.min_visible, ghosts=scene.ghosts, coarse=coarse)
     scene.ghosts = list(seen)
     lap("unexplained")
     n_new = len(seeds)
@@ -358,7 +378,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         norm = normalise(img, lv)
         sxy, sz = effective_sigmas(psf, voxel_um)
         new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                             sigma_z_um=sz, pad_um=3 * sxy, step=config.stride)
+                                             sigma_z_um=sz, pad_um=3 * sxy, step=step2)
         centres = np.vstack([res.centres, new_c])
         radii = np.concatenate([res.radii, new_r])
         n_slices = np.concatenate([n_slices, new_ns])
@@ -369,7 +389,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         levels = np.vstack([res.levels, lv_new])
         # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
         # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
-        res_new = refine_stack(img, centres, radii, n_sweeps=1, active=focus, levels=levels,
+        res_new = refine_stack(fimg, centres, radii, n_sweeps=1, active=focus, levels=levels,
                                **{**kw, "max_sweeps": None})
         n_refit += n_new
         keep = ~focus | _plausible(res_new, radius_um, lo, hi)
@@ -382,7 +402,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         base = _subset(base, keep)
         if focus.any():
             near = _around(centres, focus, 2.2 * radius_um)
-            res3 = refine_stack(img, centres, radii, n_sweeps=config.n_sweeps, active=near, levels=levels, **kw)
+            res3 = refine_stack(fimg, centres, radii, n_sweeps=config.n_sweeps, active=near, levels=levels, **kw)
             _keep_frozen_stats(res3, base, near)
             res = res3
             n_refit += int(near.sum())
@@ -404,7 +424,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
     skipped = 1.0 - n_new / max(len(df), 1)
     return TapResult(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped, scene=scene,
-                     timings=timings)
+                     timings=timings, levels=lv)
 
 
 def _around(centres, focus, radius):
@@ -445,8 +465,27 @@ def _prev_levels(prev):
     return prev[cols].to_numpy(float) if all(c in prev for c in cols) else None
 
 
+def _unexplained_mask(norm, centres, radii, *, voxel_um, origin_um, psf_sigma_um, wall, dark_max=0.5,
+                      explained_min=0.1):
+    """``(norm < dark_max) & (model_image(...) < explained_min)`` without rendering the whole model."""
+    from . import _kernels as K
+    from .refine import wall_darkness
+
+    sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
+    org = np.asarray(origin_um, np.float64)
+    vox = np.asarray(voxel_um, np.float64)
+    wd = (np.zeros((0, 0)) if wall is None else
+          np.ascontiguousarray(wall_darkness(norm.shape[1:], org[1:], vox[1:], wall, sxy), np.float64))
+    out = np.empty(norm.shape, np.bool_)
+    K.unexplained_mask(np.ascontiguousarray(norm, np.float32), org, vox,
+                       np.ascontiguousarray(np.asarray(centres, np.float64).reshape(-1, 3)),
+                       np.ascontiguousarray(np.asarray(radii, np.float64).reshape(-1)), sxy, sz, wd,
+                       float(dark_max), float(explained_min), out)
+    return out
+
+
 def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_um, radius_um, psf_sigma_um, wall,
-                       min_fraction, ghosts=()):
+                       min_fraction, ghosts=(), coarse=None):
     """Seeds in dark regions the model of the kept beads does not explain.
 
     ``img`` is the raw stack and ``levels`` its :class:`~tracking.detect.Levels`;
@@ -456,7 +495,8 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     voxels per radius); each connected unexplained region is then seeded at full
     resolution on its own bounding box (plus a bead's margin), so a warm tap
     with a few jumps never pays for a distance transform of the whole stack.
-    ``ghosts`` are regions smaller than half a bead whose seeds did not fit as
+    ``coarse`` is ``block_normalised(img, levels, bin_factors(...))`` where the
+    caller has it.  ``ghosts`` are regions smaller than half a bead whose seeds did not fit as
     beads on an earlier tap (slivers of beads cut by a face, not tracked): a
     region at the same place with the same volume as when it was first
     remembered (within 10 % and 2 % of a bead) is skipped, because the image
@@ -483,10 +523,8 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     org = np.asarray(origin_um, float)
     f = np.asarray(bin_factors(radius_um, vox), int)
     vb, ob = vox * f, org + 0.5 * (f - 1) * vox
-    nb = block_normalised(img, levels, f)
-    Pb = model_image(nb.shape, centres, radii, voxel_um=tuple(vb), origin_um=tuple(ob), psf_sigma_um=psf_sigma_um,
-                     wall=wall)
-    U = (nb < 0.5) & (Pb < 0.1)
+    nb = block_normalised(img, levels, f) if coarse is None else coarse
+    U = _unexplained_mask(nb, centres, radii, voxel_um=vb, origin_um=ob, psf_sigma_um=psf_sigma_um, wall=wall)
     if inside is not None:
         U &= (block_mean(np.asarray(inside, np.float32), f[1:]) > 0.999)[None]
     bead_um3 = (4 / 3) * math.pi * radius_um**3
@@ -573,14 +611,17 @@ def _subset(res, keep):
 
 
 def _plausible(res, radius_um, lo, hi):
-    """Fits that converged to a bead: finite, radius within 25 % of nominal, centre near the volume, located
+    """Fits that converged to a bead: finite, radius within 25 % of nominal, part of it inside the volume
+    (centre less than 0.9 R outside it: a bead cut by a face darkens its neighbours' fit regions, and dropped
+    from the model it left their fits 1-6 um off on the ``realistic`` bench scene once the fits used block
+    means; such beads are reported with ``edge`` set and their small ``visible`` fraction), located
     to better than 0.1 R (a bead at SNR 1.2 is located to ~0.006 R), and darker than the fluid by more than
     10 standard errors of that contrast (a blob of noise in an empty stack fitted b0 = -0.4 ADU, sigma 0.09 R;
     a bead at SNR 1.2 has ~100)."""
     c, r = res.centres, res.radii
     finite = np.all(np.isfinite(c), axis=1) & np.isfinite(r) & (res.nvox > 0)
     ok_r = (r > 0.75 * radius_um) & (r < 1.25 * radius_um)
-    near = np.all((c > lo - 0.5 * radius_um) & (c < hi + 0.5 * radius_um), axis=1)
+    near = np.all((c > lo - 0.9 * radius_um) & (c < hi + 0.9 * radius_um), axis=1)
     with np.errstate(invalid="ignore"):
         located = np.nan_to_num(res.sigma[:, :3], nan=np.inf).max(axis=1) < 0.1 * radius_um
     dark = np.ones(len(r), bool) if res.contrast_z is None else ~(res.contrast_z < 10.0)

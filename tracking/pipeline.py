@@ -24,7 +24,7 @@ from acquisition.errors import ParameterError, SequenceError
 
 from .config import TrackConfig
 from .jumps import JUMP_COLUMNS, find_jumps
-from .link import link_taps, register_shift
+from .link import link_taps, phase_spectrum, register_shift
 from .locate import BEAD_COLUMNS, SceneInfo, locate_stack
 
 __all__ = ["track", "TrackResult", "POSITION_COLUMNS", "rerun_jumps"]
@@ -241,7 +241,7 @@ class _BlockRunner:
     def __init__(self, seq, parts, config, radius):
         self.seq, self.parts, self.config, self.radius = seq, parts, config, radius
         self.prev = None
-        self.prev_norm = None
+        self.prev_spec = None
         self.prev_index = None
         self.scene = None if config.psf_sigma_um is None else SceneInfo(psf_sigma_um=tuple(config.psf_sigma_um))
         self.scene_ready = False
@@ -255,7 +255,7 @@ class _BlockRunner:
             info = json.loads(part.with_suffix(".json").read_text())
             if not self.scene_ready:
                 self.scene, self.scene_ready = _scene_from(info), True
-            self.prev_norm, self.prev_index = None, i
+            self.prev_spec, self.prev_index = None, i
             return info
         t_read = time.perf_counter()
         img = seq[i]
@@ -263,36 +263,51 @@ class _BlockRunner:
         read_s = t0 - t_read
         if seq.is_section:
             return self._section(i, tap, img, part, t0, read_s)
-        norm = self._coarse(img)
         shift = np.zeros(3)
         use_prev = self.prev
+        lv = norm = spec = None
         if self.prev is not None and self.config.warm_start:
-            if self.prev_norm is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
-                self.prev_norm = self._coarse(seq[self.prev_index])
-            shift = register_shift(self.prev_norm, norm, self._coarse_voxel,
+            if self.prev_spec is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
+                self.prev_spec = phase_spectrum(self._coarse(seq[self.prev_index])[1])
+            # the levels and block means of this tap serve the registration and the tap's own search for
+            # unexplained darkness (locate_stack)
+            lv, norm = self._coarse(img)
+            spec = phase_spectrum(norm)
+            shift = register_shift(None, norm, self._coarse_voxel, spectra=(self.prev_spec, spec),
                                    max_shift_um=self.config.max_shift_D * 2 * self.radius)
             # the stage moved: carry the previous beads along (sub-voxel shifts are left to the warm fit)
             if np.any(np.abs(shift) > 0.5 * np.asarray(seq.voxel_um)):
                 use_prev = self.prev.copy()
                 use_prev[["z_um", "y_um", "x_um"]] += shift
         res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
-                           config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None)
+                           config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None,
+                           levels=lv, coarse=norm)
+        if spec is None and self.config.warm_start:   # a first (cold) tap: its spectrum for the next tap
+            from .detect import bin_factors, block_normalised
+
+            self._coarse_voxel = tuple(float(v) * b for v, b in
+                                       zip(seq.voxel_um, bin_factors(self.radius, seq.voxel_um)))
+            spec = phase_spectrum(block_normalised(img, res.levels, bin_factors(self.radius, seq.voxel_um)))
         info = self._save(part, tap, res, shift, t0, read_s)
-        self.prev, self.prev_norm, self.prev_index = res.beads, norm, i
+        self.prev, self.prev_spec, self.prev_index = res.beads, spec, i
         return info
 
     def _coarse(self, img):
-        """The normalised stack on block means of ~8 voxels per bead radius: what the stage registration needs.
+        """This tap's fluid levels inside the container and its normalised block means (~8 voxels per radius).
 
         Phase correlation on these blocks (9x fewer voxels on a 12 um grid for
         D = 600 um) places a stage shift within a fraction of a block; shifts
-        under half a voxel are left to the warm fit anyway.
+        under half a voxel are left to the warm fit anyway.  The levels are
+        those ``locate_stack`` takes (the scene's container known from the first tap).
         """
         from .detect import bin_factors, block_normalised, fluid_levels, level_block
 
         f = bin_factors(self.radius, self.seq.voxel_um)
         self._coarse_voxel = tuple(float(v) * b for v, b in zip(self.seq.voxel_um, f))
-        return block_normalised(img, fluid_levels(img, block=level_block(self.radius, self.seq.voxel_um)), f)
+        c = self.scene.container if self.scene is not None else None
+        inside = None if c is None else c.inside(img.shape[1:], self.seq.origin_um[1:], self.seq.voxel_um[1:])
+        lv = fluid_levels(img, inside=inside, block=level_block(self.radius, self.seq.voxel_um))
+        return lv, block_normalised(img, lv, f)
 
     def _save(self, part, tap, res, shift, t0, read_s=0.0):
         """Write one finished tap (beads and its record) atomically; returns the record."""
@@ -316,7 +331,7 @@ class _BlockRunner:
         res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
                              config=self.config, scene=self.scene if self.scene_ready else None)
         info = self._save(part, tap, res, np.zeros(3), t0, read_s)
-        self.prev, self.prev_norm, self.prev_index = res.beads, None, i
+        self.prev, self.prev_spec, self.prev_index = res.beads, None, i
         return info
 
 

@@ -19,7 +19,81 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "colour_classes", "model_image", "image_noise",
-           "wall_darkness"]
+           "wall_darkness", "FitGrid", "fit_grid", "auto_fit_bin"]
+
+
+@dataclass
+class FitGrid:
+    """The image the refinement fits, with its grid and voxel noise: the stack itself or its block means.
+
+    Attributes
+    ----------
+    image : ndarray (Z, Y, X)
+        Voxels (or block means) fitted.
+    voxel_um, origin_um : tuple of 3 float
+        Their size and the centre of element (0, 0, 0), micrometres.
+    noise : (float, float)
+        Variance model ``v0 + v1 (I - a)`` of one element, ADU^2.
+    factors : tuple of 3 int
+        Voxels per element along (z, y, x); (1, 1, 1) is the stack itself.
+    """
+
+    image: np.ndarray
+    voxel_um: tuple
+    origin_um: tuple
+    noise: tuple
+    factors: tuple = (1, 1, 1)
+
+
+def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0) -> tuple[int, int, int]:
+    """Block sizes (z, y, x) in voxels for :func:`fit_grid`: blocks of at most ``block_R`` bead radii per axis.
+
+    R/6 gives (2, 4, 4) for 600 µm beads on 24 x 12 x 12 µm voxels and (1, 2, 2)
+    on 48 x 24 x 24 µm voxels; (1, 1, 1) where the voxels are already that coarse.
+    """
+    return tuple(int(max(1, math.floor(block_R * float(radius_um) / float(v) + 1e-9))) for v in voxel_um)
+
+
+def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1)) -> FitGrid:
+    """The stack as block means of ``factors`` voxels, with the grid and the noise that go with them.
+
+    A fit on block means keeps every photon (the variance of a mean of ``n``
+    voxels is the voxel variance over ``n``) and costs ``n`` times fewer voxel
+    evaluations; the block integration widens the blur the model sees by
+    ``d^2 / 12`` per axis (:func:`effective_sigmas` of the block size), which
+    the model takes in as it does a voxel's.  On the ``realistic`` scene with
+    (2, 4, 4) blocks the centre errors were 1.2x those of a fit on every voxel
+    at 1/29 of its time, where fitting every 4th row and column (``stride`` 4)
+    gave 3.5x (``/work/lead/s5/bin_exp.py``, 2026-12-13).  Only whole blocks are
+    kept (a partial block at a far face would not sit at its nominal centre).
+
+    Parameters
+    ----------
+    image : ndarray (Z, Y, X)
+    voxel_um, origin_um : sequence of 3 float
+        Grid of ``image``, micrometres.
+    noise : (float, float)
+        Voxel variance model (v0, v1), ADU^2.
+    factors : sequence of 3 int
+        Block size (z, y, x) in voxels; clipped to the image's extent.
+
+    Returns
+    -------
+    FitGrid
+    """
+    from .detect import block_mean
+
+    img = np.asarray(image)
+    f = np.array([max(1, min(int(b), int(n))) for b, n in zip(factors, img.shape)], int)
+    vox = np.asarray(voxel_um, float)
+    org = np.asarray(origin_um, float)
+    if np.all(f == 1):
+        return FitGrid(img, tuple(vox), tuple(org), (float(noise[0]), float(noise[1])))
+    shp = (np.asarray(img.shape) // f) * f
+    img = block_mean(img[:shp[0], :shp[1], :shp[2]], tuple(f))
+    n = float(np.prod(f))
+    return FitGrid(img, tuple(vox * f), tuple(org + 0.5 * (f - 1) * vox), (float(noise[0]) / n, float(noise[1]) / n),
+                   tuple(int(b) for b in f))
 
 
 def effective_sigmas(psf_sigma_um, voxel_um) -> tuple[float, float]:

@@ -40,11 +40,18 @@ def _validate(args) -> int:
 
     from .validate import markdown_table, validate
 
-    cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride)
+    cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
+                      fit_bin=args.fit_bin or (1, 1, 1))
     res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
     print(markdown_table(res.summary()))
     print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")
     return 0
+
+
+def _ints(n):
+    from tracking._cli import _ints as parse
+
+    return parse(n)
 
 
 def _pair(text: str):
@@ -74,6 +81,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
     v.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement; default 1)")
+    v.add_argument("--fit-bin", type=_ints(3), metavar="BZ,BY,BX",
+                   help="refine on block means of BZ x BY x BX voxels (e.g. 2,4,4; default 1,1,1)")
     v.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
     v.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     v.set_defaults(func=_validate)

@@ -63,10 +63,12 @@ SETTINGS = {
     "psf given": {"psf_sigma_um": "psf"},
     "cold": {"warm_start": False},
     "stride 2": {"stride": 2},
-    # every 4th row and column, one warm sweep, sweeps settled at one standard error: ~16x fewer voxel
-    # evaluations per sweep, errors ~1.2-4x the default's
-    "fast": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},
-    "fast, psf given": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0, "psf_sigma_um": "psf"},
+    # fits on block means of ~R/6 per axis ("auto": 2 x 4 x 4 voxels on the 24 x 12 x 12 um scenes), two cold
+    # sweeps, one warm sweep, no settling sweeps: ~30x fewer voxel evaluations per sweep
+    "fast": {"fit_bin": "auto", "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 0.0},
+    "fast, psf given": {"fit_bin": "auto", "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 0.0,
+                        "psf_sigma_um": "psf"},
+    "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # session 4's fast setting
     "one warm sweep": {"warm_sweeps": 1},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
@@ -379,10 +381,14 @@ def tracker_config(setting: str, render_params):
     """The :class:`tracking.TrackConfig` of ``SETTINGS[setting]`` for a scene rendered with ``render_params``."""
     from tracking import TrackConfig
 
+    from tracking.refine import auto_fit_bin
+
     changes = dict(SETTINGS[setting])
     if changes.get("psf_sigma_um") == "psf":
         sxy, sz = render_params.psf_sigmas_um
         changes["psf_sigma_um"] = (float(sz), float(sxy))
+    if changes.get("fit_bin") == "auto":
+        changes["fit_bin"] = auto_fit_bin(0.5 * render_params.diameter_um, render_params.voxel_um)
     return TrackConfig(**changes)
 
 

@@ -58,10 +58,16 @@ def _matched_errors(positions, traj):
     return np.concatenate(errs)
 
 
-def test_track_finds_links_and_catalogues_the_jump(tmp_path):
+# the bench's fast setting: fits on 2 x 4 x 4 block means, two cold sweeps, one warm sweep, no settling
+FAST = dict(fit_bin=(2, 4, 4), n_sweeps=2, warm_sweeps=1, settle_sigma=0.0)
+
+
+@pytest.mark.parametrize("fast", [False, True], ids=["default", "fast"])
+def test_track_finds_links_and_catalogues_the_jump(tmp_path, fast):
     traj = _scene()
     seq = _write(tmp_path, traj)
-    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False, csv=True)
+    cfg = TrackConfig(psf_sigma_um=PSF, **(FAST if fast else {}))
+    res = track(seq, tmp_path / "out", config=cfg, progress=False, csv=True)
     pos = res.positions
     assert set(pos.tap) == {0, 1, 2, 3} and pos.particle.nunique() == 8
     err = _matched_errors(pos, traj)
@@ -84,10 +90,11 @@ def test_track_finds_links_and_catalogues_the_jump(tmp_path):
         assert (tmp_path / "out" / name).is_file()
 
 
-def test_track_resumes_finished_taps(tmp_path):
+@pytest.mark.parametrize("fast", [False, True], ids=["default", "fast"])
+def test_track_resumes_finished_taps(tmp_path, fast):
     traj = _scene(seed=1, n_taps=3)
     seq = _write(tmp_path, traj, seed=1)
-    cfg = TrackConfig(psf_sigma_um=PSF)
+    cfg = TrackConfig(psf_sigma_um=PSF, **(FAST if fast else {}))
     first = track(seq, tmp_path / "out", config=cfg, progress=False)
     parts = sorted((tmp_path / "out" / "parts").glob("tap_*.parquet"))
     stamps = [p.stat().st_mtime_ns for p in parts]
@@ -114,6 +121,9 @@ def test_bad_diameter_is_refused_before_work(tmp_path):
     seq = _write(tmp_path, _scene(n_taps=1), noise=False)
     with pytest.raises(ParameterError, match="only 2.0 voxels wide"):
         track(seq, None, config=TrackConfig(diameter_um=24.0), progress=False)
+    with pytest.raises(ParameterError, match="fit_bin"):
+        TrackConfig(fit_bin=(2, 4))
+    assert TrackConfig.from_dict(TrackConfig(fit_bin=(2, 4, 4)).to_dict()).fit_bin == (2, 4, 4)
     with pytest.raises(ParameterError, match="diameter_um=-1"):
         TrackConfig(diameter_um=-1)
 

@@ -168,3 +168,61 @@ def test_colour_and_jacobi_sweeps_reach_the_same_centres():
     assert np.abs(gs.centres - c).max() < 0.3 and np.abs(start - c).max() > 6.0
     np.testing.assert_allclose(gs.centres, jac.centres, atol=2e-3)
     np.testing.assert_allclose(gs.radii, jac.radii, atol=2e-3)
+
+
+def test_fit_grid_is_block_means_with_their_grid_and_noise():
+    from tracking.refine import fit_grid
+
+    img = np.arange(5 * 9 * 8, dtype=np.float64).reshape(5, 9, 8)
+    g = fit_grid(img, voxel_um=VOX, origin_um=(10.0, 20.0, 30.0), noise=(8.0, 4.0), factors=(2, 4, 4))
+    # whole blocks only: 4 of 5 slices, 8 of 9 rows, 8 columns
+    want = img[:4, :8, :8].reshape(2, 2, 2, 4, 2, 4).mean(axis=(1, 3, 5))
+    np.testing.assert_allclose(g.image, want, rtol=1e-6)
+    assert g.voxel_um == (48.0, 48.0, 48.0)
+    # element (0, 0, 0) is centred between voxels 0 and 1 (z) and 1 and 2 (y, x)
+    assert g.origin_um == (10.0 + 12.0, 20.0 + 18.0, 30.0 + 18.0)
+    assert g.noise == (0.25, 0.125)          # the variance of a mean of 32 voxels
+    same = fit_grid(img, voxel_um=VOX, origin_um=(0, 0, 0), noise=(8.0, 4.0))
+    assert same.image is img and same.noise == (8.0, 4.0)
+
+
+def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius():
+    from tracking.refine import auto_fit_bin
+
+    assert auto_fit_bin(300.0, (24.0, 12.0, 12.0)) == (2, 4, 4)
+    assert auto_fit_bin(300.0, (48.0, 24.0, 24.0)) == (1, 2, 2)
+    assert auto_fit_bin(300.0, (60.0, 60.0, 60.0)) == (1, 1, 1)
+
+
+def test_fits_on_block_means_beat_striding_and_stay_calibrated():
+    """(2, 4, 4) block means keep every photon: errors well below every-4th-row fits, sigmas calibrated."""
+    from tracking.refine import fit_grid
+
+    rng = np.random.default_rng(3)
+    c = _cluster(rng)
+    radii = np.full(5, R)
+    shape, origin = (70, 132, 172), (0.0, 0.0, 0.0)
+    eb, sb, es = [], [], []
+    for _ in range(4):
+        img = _image(c, radii, shape, origin, noise=400.0, rng=rng)
+        start = c + rng.normal(0, 5, c.shape)
+        g = fit_grid(img, voxel_um=VOX, origin_um=origin, noise=(4.0, 2.0), factors=(2, 4, 4))
+        rb = refine_stack(g.image, start, np.full(5, 295.0), voxel_um=g.voxel_um, origin_um=g.origin_um,
+                          psf_sigma_um=PSF, noise=g.noise, n_sweeps=3)
+        rs = refine_stack(img, start, np.full(5, 295.0), voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF,
+                          noise=(4.0, 2.0), n_sweeps=3, stride=4)
+        eb.append(rb.centres - c)
+        sb.append(rb.sigma[:, :3])
+        es.append(rs.centres - c)
+    eb, sb, es = np.concatenate(eb), np.concatenate(sb), np.concatenate(es)
+    rms_b, rms_s = np.sqrt((eb**2).mean()), np.sqrt((es**2).mean())
+    assert rms_b < 0.6 * rms_s                 # measured 0.07 against 0.16-0.22 um; ~3x in the realistic bench scene
+    # the block integration is only approximated (a Gaussian of the block's variance): a bias of up to ~0.15 um
+    # (0.00025 D) where beads touch, which the noise-only sigmas (~0.05 um) do not cover: spreads 1.3-1.5 measured
+    z = eb / sb
+    assert 0.7 < z.std() < 1.8
+    clean = _image(c, radii, shape, origin)
+    g = fit_grid(clean, voxel_um=VOX, origin_um=origin, noise=(4.0, 2.0), factors=(2, 4, 4))
+    rc = refine_stack(g.image, c + 3.0, np.full(5, 295.0), voxel_um=g.voxel_um, origin_um=g.origin_um,
+                      psf_sigma_um=PSF, noise=g.noise, n_sweeps=4)
+    assert np.abs(rc.centres - c).max() < 0.3
