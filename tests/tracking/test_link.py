@@ -19,9 +19,14 @@ def test_register_shift_recovers_a_known_stage_shift(shift_um):
     shape = (40, 128, 128)
     rng = np.random.default_rng(1)
     c = np.column_stack([rng.uniform(300, 660, 6), rng.uniform(300, 1236, 6), rng.uniform(300, 1236, 6)])
-    got = register_shift(_beads(shape, vox, c), _beads(shape, vox, c + np.array(shift_um)), vox,
-                         max_shift_um=300.0)
+    a, b = _beads(shape, vox, c), _beads(shape, vox, c + np.array(shift_um))
+    got = register_shift(a, b, vox, max_shift_um=300.0)
     assert np.all(np.abs(got - np.array(shift_um)) < 0.15 * np.array(vox)), got
+    # the pipeline keeps the previous tap's spectrum: the same shift from it
+    from tracking.link import phase_spectrum
+
+    kept = register_shift(None, b, vox, max_shift_um=300.0, spectra=(phase_spectrum(a), None))
+    np.testing.assert_array_equal(kept, got)
 
 
 def test_register_shift_bounded_search_ignores_the_lattice_period():

@@ -226,3 +226,23 @@ def test_fits_on_block_means_beat_striding_and_stay_calibrated():
     rc = refine_stack(g.image, c + 3.0, np.full(5, 295.0), voxel_um=g.voxel_um, origin_um=g.origin_um,
                       psf_sigma_um=PSF, noise=g.noise, n_sweeps=4)
     assert np.abs(rc.centres - c).max() < 0.3
+
+
+def test_unexplained_mask_equals_thresholding_the_rendered_model():
+    """The kernel stops at the first bright or explained state of a voxel: the same mask as rendering it all."""
+    from tracking.locate import _unexplained_mask
+
+    rng = np.random.default_rng(0)
+    shape, vox, org = (60, 80, 80), (24.0, 36.0, 36.0), (12.0, 18.0, 18.0)
+    c = rng.uniform([0, 0, 0], [1440, 2880, 2880], (60, 3))
+    r = rng.uniform(280, 320, 60)
+    wall = ((1400.0, 1500.0), 2600.0)
+    P = model_image(shape, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall)
+    # the image: the model with noise and unexplained dark specks
+    norm = np.clip(1 - P + rng.normal(0, 0.3, shape) - 0.3 * (rng.random(shape) < 0.2), -1, 2).astype(np.float32)
+    want = (norm < 0.5) & (P < 0.1)
+    got = _unexplained_mask(norm, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall)
+    assert want.sum() > 1000
+    np.testing.assert_array_equal(got, want)
+    assert not _unexplained_mask(norm, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall,
+                                 dark_max=-2.0).any()
