@@ -5,6 +5,21 @@ kernel is serial, so results never depend on the number of numba threads; the
 only randomness is :func:`uniform`, a counter-based hash of
 ``(seed, stream, a, b)``, so a run is reproducible from its seed whatever order
 or process computes it.
+
+Speed of :func:`settle` (Dec 2026).  A late tap of the paper's run (N = 4096,
+32 R floor, noise 0.01) makes ~2.2e5 sphere visits in ~115 sweeps, ~49 moves
+per sphere: the cost is the work per visit, not the per-sweep scans.  It was
+dominated by the candidate search (27 cells of ~1.3 spheres each, ~36
+distance tests to find ~5 spheres within reach).  The candidates now come
+from per-sphere neighbour lists (radius reach + ``LIST_SKIN``), filtered with
+the same distance test and sorted into the order the 27-cell scan meets them,
+so every move sees exactly the candidates, in exactly the order, of the
+cell scan: the results are bit-identical to the plain cell scan (checked:
+20 taps from a 10^4-tap checkpoint, max |dpos| = 0, same phi.csv rows).
+Also: the cell list is rebuilt only after a sweep in which some sphere
+changed cell (otherwise it is the same list), the candidates' separations
+are computed once per visit, the noise hash's per-sweep part once per sweep,
+and a re-projection pass that found no overlap skips the overlap re-check.
 """
 
 from __future__ import annotations
@@ -33,6 +48,11 @@ OVERLAP_TOL = 1e-11
 V_TOL = 1e-10
 #: Moves shorter than this (R) count as no move.
 MOVE_TOL = 1e-13
+#: Skin of the neighbour lists that give :func:`settle` its candidates (R): 0.3 / 0.5 / 0.8 / 1.2
+#: cost 0.59 / 0.58 / 0.56 / 0.61 of the plain cell scan per tap (late taps of the full run).
+LIST_SKIN = 0.8
+#: Places per neighbour list (an overflow switches the lists off for the call: never seen).
+LIST_MAX = 64
 
 
 @njit(cache=True, inline="always")
@@ -49,6 +69,22 @@ def uniform(seed, stream, a, b, c):
     h = _mix(h ^ (np.uint64(stream) * _GOLDEN))
     h = _mix(h ^ (np.uint64(a) + _GOLDEN))
     h = _mix(h ^ (np.uint64(b) * _M1 + _GOLDEN))
+    h = _mix(h ^ (np.uint64(c) * _M2 + _GOLDEN))
+    return ((h >> _S11).item() + 0.5) * (1.0 / 9007199254740992.0)
+
+
+@njit(cache=True)
+def _uniform_prefix(seed, stream, a, b):
+    """The part of :func:`uniform` that does not depend on its last counter ``c``."""
+    h = _mix(np.uint64(seed) + _GOLDEN)
+    h = _mix(h ^ (np.uint64(stream) * _GOLDEN))
+    h = _mix(h ^ (np.uint64(a) + _GOLDEN))
+    return _mix(h ^ (np.uint64(b) * _M1 + _GOLDEN))
+
+
+@njit(cache=True, inline="always")
+def _uniform_tail(h, c):
+    """``uniform(seed, stream, a, b, c)`` from ``h = _uniform_prefix(seed, stream, a, b)`` (same bits)."""
     h = _mix(h ^ (np.uint64(c) * _M2 + _GOLDEN))
     return ((h >> _S11).item() + 0.5) * (1.0 / 9007199254740992.0)
 
@@ -142,6 +178,312 @@ def _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc):
                         cand[m] = k
                         m += 1
     return m
+
+
+@njit(cache=True)
+def _build_sorted(pos, nc, cs, start, items, slot, cix, ciy, ciz, xs, ys, zs):
+    """:func:`build_cells` into preallocated arrays, with each sphere's cell and the centres in cell order.
+
+    Same cells and the same order in ``items`` as :func:`build_cells` (cell
+    ``(iz * nc + iy) * nc + ix``, each cell's spheres by index); ``start``
+    needs ``nc * nc * nz + 1`` places for this call's tallest pile.  Fills
+    ``slot[i]`` (sphere i's place in ``items``), its cell ``cix, ciy, ciz[i]``
+    and ``xs, ys, zs[slot[i]]`` = its centre.  Returns the number of layers nz.
+    """
+    n = pos.shape[0]
+    zmax = 0.0
+    for i in range(n):
+        if pos[i, 2] > zmax:
+            zmax = pos[i, 2]
+    nz = int(zmax / cs) + 1
+    ncell = nc * nc * nz
+    if ncell + 1 > start.shape[0]:
+        return -nz
+    for c in range(ncell + 1):
+        start[c] = 0
+    for i in range(n):
+        ix = int(pos[i, 0] / cs)
+        iy = int(pos[i, 1] / cs)
+        iz = int(pos[i, 2] / cs)
+        if ix >= nc:
+            ix = nc - 1
+        if iy >= nc:
+            iy = nc - 1
+        if ix < 0:
+            ix = 0
+        if iy < 0:
+            iy = 0
+        if iz >= nz:
+            iz = nz - 1
+        if iz < 0:
+            iz = 0
+        cix[i] = ix
+        ciy[i] = iy
+        ciz[i] = iz
+        start[(iz * nc + iy) * nc + ix + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    for i in range(n):
+        c = (ciz[i] * nc + ciy[i]) * nc + cix[i]
+        q = start[c]
+        start[c] = q + 1
+        items[q] = i
+        slot[i] = q
+        xs[q] = pos[i, 0]
+        ys[q] = pos[i, 1]
+        zs[q] = pos[i, 2]
+    for c in range(ncell, 0, -1):  # start[c] is now the end of cell c
+        start[c] = start[c - 1]
+    start[0] = 0
+    return nz
+
+
+@njit(cache=True, inline="always")
+def _scan_range(q0, q1, qi, xi, yi, zi, xs, ys, zs, items, L, rcut2, cand, gx, gy, gz, gr2, m, maxc):
+    # branch-free: every sphere is written at place m, m advances only for a kept one
+    # (the buffers have maxc + 1 places; the first maxc in scan order are kept, as in _gather)
+    for q in range(q0, q1):
+        dx = _wrap_d(xi - xs[q], L)
+        dy = _wrap_d(yi - ys[q], L)
+        dz = zi - zs[q]
+        r2 = dx * dx + dy * dy + dz * dz
+        keep = (r2 < rcut2) & (q != qi) & (m < maxc)
+        cand[m] = items[q]
+        gx[m] = dx
+        gy[m] = dy
+        gz[m] = dz
+        gr2[m] = r2
+        m += np.int64(keep)
+    return m
+
+
+@njit(cache=True, inline="always")
+def _gather_cells(i, pos, L, nc, nz, start, items, slot, cix, ciy, ciz, xs, ys, zs, rcut2,
+                  cand, gx, gy, gz, gr2, maxc):
+    """:func:`_gather` on the cell-ordered copies: the same candidates in the same order.
+
+    Also returns each candidate's separation (``gx, gy, gz``: minimum image of
+    r_i - r_k, ``gr2`` its square, computed exactly as :func:`_gather` and the
+    contact tests do).  The three cells of a row (x offsets -1, 0, +1) are
+    consecutive in ``items`` unless the row wraps, so a row is one or two ranges.
+    """
+    ix = cix[i]
+    iy = ciy[i]
+    iz = ciz[i]
+    qi = slot[i]
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    m = 0
+    for ddz in range(-1, 2):
+        jz = iz + ddz
+        if jz < 0 or jz >= nz:
+            continue
+        for ddy in range(-1, 2):
+            jy = iy + ddy
+            if jy < 0:
+                jy += nc
+            elif jy >= nc:
+                jy -= nc
+            row = (jz * nc + jy) * nc
+            if ix == 0:
+                m = _scan_range(start[row + nc - 1], start[row + nc], qi, xi, yi, zi, xs, ys, zs, items,
+                                L, rcut2, cand, gx, gy, gz, gr2, m, maxc)
+                m = _scan_range(start[row], start[row + 2], qi, xi, yi, zi, xs, ys, zs, items,
+                                L, rcut2, cand, gx, gy, gz, gr2, m, maxc)
+            elif ix == nc - 1:
+                m = _scan_range(start[row + nc - 2], start[row + nc], qi, xi, yi, zi, xs, ys, zs, items,
+                                L, rcut2, cand, gx, gy, gz, gr2, m, maxc)
+                m = _scan_range(start[row], start[row + 1], qi, xi, yi, zi, xs, ys, zs, items,
+                                L, rcut2, cand, gx, gy, gz, gr2, m, maxc)
+            else:
+                m = _scan_range(start[row + ix - 1], start[row + ix + 2], qi, xi, yi, zi, xs, ys, zs,
+                                items, L, rcut2, cand, gx, gy, gz, gr2, m, maxc)
+    return m
+
+
+@njit(cache=True, inline="always")
+def _scan_key(k, ix, iy, iz, nc, n, cix, ciy, ciz):
+    """Place of sphere k in :func:`_gather`'s scan around the cell (ix, iy, iz), -1 outside its 27 cells.
+
+    Layer offset, then row offset, then column offset (each -1, 0, +1, x and y
+    periodic), then index: the order :func:`_gather` meets the spheres in.
+    """
+    h = nc // 2
+    ox = cix[k] - ix
+    ox += nc * (np.int64(ox < -h) - np.int64(ox > h))
+    oy = ciy[k] - iy
+    oy += nc * (np.int64(oy < -h) - np.int64(oy > h))
+    oz = ciz[k] - iz
+    if ox < -1 or ox > 1 or oy < -1 or oy > 1 or oz < -1 or oz > 1:
+        return -1
+    return (((oz + 1) * 3 + oy + 1) * 3 + ox + 1) * n + k
+
+
+@njit(cache=True)
+def _rebuild_list(i, L, nc, cs, nz, start, items, slot, cix, ciy, ciz, xs, ys, zs, rv2, reach, nbr, cnt,
+                  dirty):
+    """Neighbour list of sphere i: every sphere within sqrt(rv2) now; i is added to their lists.
+
+    Scans the cells (of the sweep's start) that meet the cube of half side
+    ``reach`` around i's centre: ``reach`` is the list radius plus the
+    longest move a sphere can have made since the cells were built (i has not
+    moved since then; the others at most once), so no sphere within the list
+    radius is missed.  Needs 2 reach + cs <= L (no cell twice).  A partner
+    whose list is full is marked ``dirty`` (rebuilt before its next use).
+    Returns False if i's own list overflowed (the lists must then not be used).
+    """
+    maxn = nbr.shape[1]
+    qi = slot[i]
+    xi = xs[qi]
+    yi = ys[qi]
+    zi = zs[qi]
+    lox = int(np.floor((xi - reach) / cs))
+    hix = int(np.floor((xi + reach) / cs))
+    loy = int(np.floor((yi - reach) / cs))
+    hiy = int(np.floor((yi + reach) / cs))
+    loz = int(np.floor((zi - reach) / cs))
+    hiz = int(np.floor((zi + reach) / cs))
+    if loz < 0:
+        loz = 0
+    if hiz > nz - 1:
+        hiz = nz - 1
+    # the x cells as one or two contiguous ranges [a0, b0), [a1, b1)
+    a1 = 0
+    b1 = 0
+    if lox < 0:
+        a0 = lox + nc
+        b0 = nc
+        b1 = hix + 1
+    elif hix >= nc:
+        a0 = lox
+        b0 = nc
+        b1 = hix + 1 - nc
+    else:
+        a0 = lox
+        b0 = hix + 1
+    m = 0
+    ok = True
+    for jz in range(loz, hiz + 1):
+        for jy0 in range(loy, hiy + 1):
+            jy = jy0
+            if jy < 0:
+                jy += nc
+            elif jy >= nc:
+                jy -= nc
+            row = (jz * nc + jy) * nc
+            for part in range(2):
+                if part == 0:
+                    q0 = start[row + a0]
+                    q1 = start[row + b0]
+                else:
+                    q0 = start[row + a1]
+                    q1 = start[row + b1]
+                for q in range(q0, q1):
+                    dx = _wrap_d(xi - xs[q], L)
+                    dy = _wrap_d(yi - ys[q], L)
+                    dz = zi - zs[q]
+                    if dx * dx + dy * dy + dz * dz < rv2 and q != qi:
+                        k = items[q]
+                        if m < maxn:
+                            nbr[i, m] = k
+                            m += 1
+                        else:
+                            ok = False
+                        # symmetric: i into k's list
+                        present = False
+                        for p in range(cnt[k]):
+                            if nbr[k, p] == i:
+                                present = True
+                                break
+                        if not present:
+                            if cnt[k] < maxn:
+                                nbr[k, cnt[k]] = i
+                                cnt[k] += 1
+                            else:
+                                dirty[k] = 1
+    # keep the list in scan order (the gathers then sort almost nothing)
+    ix = cix[i]
+    iy = ciy[i]
+    iz = ciz[i]
+    n = xs.shape[0]
+    for q in range(1, m):
+        k = nbr[i, q]
+        kv = _scan_key(k, ix, iy, iz, nc, n, cix, ciy, ciz)
+        kv = kv if kv >= 0 else 1 << 62
+        p = q
+        while p > 0:
+            kp = _scan_key(nbr[i, p - 1], ix, iy, iz, nc, n, cix, ciy, ciz)
+            kp = kp if kp >= 0 else 1 << 62
+            if kp <= kv:
+                break
+            nbr[i, p] = nbr[i, p - 1]
+            p -= 1
+        nbr[i, p] = k
+    cnt[i] = m
+    dirty[i] = 0
+    return ok
+
+
+@njit(cache=True, inline="always")
+def _gather_list(i, pos, L, nc, n, nbr, cnt, cix, ciy, ciz, rcut2, cand, gx, gy, gz, gr2, keys, maxc):
+    """:func:`_gather`'s candidates from i's neighbour list: the same spheres in the same order.
+
+    The list holds every sphere within reach (and some farther ones): those
+    within sqrt(rcut2) (the same test, same arithmetic) whose cell at the
+    sweep's start is one of the 27 around i's (always, given the cell side;
+    checked anyway) are kept and sorted by :func:`_scan_key`.  Fills the
+    separations like :func:`_gather_cells`.  The buffers need cnt[i] + 1 places.
+    """
+    xi = pos[i, 0]
+    yi = pos[i, 1]
+    zi = pos[i, 2]
+    m = 0
+    for q in range(cnt[i]):  # branch-free filter: write at m, advance for a kept one
+        k = nbr[i, q]
+        dx = _wrap_d(xi - pos[k, 0], L)
+        dy = _wrap_d(yi - pos[k, 1], L)
+        dz = zi - pos[k, 2]
+        r2 = dx * dx + dy * dy + dz * dz
+        cand[m] = k
+        gx[m] = dx
+        gy[m] = dy
+        gz[m] = dz
+        gr2[m] = r2
+        m += np.int64(r2 < rcut2)
+    ix = cix[i]
+    iy = ciy[i]
+    iz = ciz[i]
+    # insertion sort by scan place (the lists are kept in that order, so this rarely moves anything)
+    mm = 0
+    for q in range(m):
+        kv = _scan_key(cand[q], ix, iy, iz, nc, n, cix, ciy, ciz)
+        if kv < 0:
+            continue  # outside the 27 cells: _gather would not see it
+        k = cand[q]
+        dx = gx[q]
+        dy = gy[q]
+        dz = gz[q]
+        r2 = gr2[q]
+        p = mm
+        while p > 0 and keys[p - 1] > kv:
+            keys[p] = keys[p - 1]
+            cand[p] = cand[p - 1]
+            gx[p] = gx[p - 1]
+            gy[p] = gy[p - 1]
+            gz[p] = gz[p - 1]
+            gr2[p] = gr2[p - 1]
+            p -= 1
+        keys[p] = kv
+        cand[p] = k
+        gx[p] = dx
+        gy[p] = dy
+        gz[p] = dz
+        gr2[p] = r2
+        mm += 1
+    if mm > maxc:
+        mm = maxc
+    return mm
 
 
 @njit(cache=True)
@@ -272,8 +614,8 @@ def build_verlet(pos, L, rv, maxn):
     return nbr, cnt, ok
 
 
-@njit(cache=True)
-def _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, maxc):
+@njit(cache=True, inline="always")
+def _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, gx, gy, gz, gr2, maxc):
     xi = pos[i, 0]
     yi = pos[i, 1]
     zi = pos[i, 2]
@@ -283,8 +625,13 @@ def _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, maxc):
         dx = _wrap_d(xi - pos[k, 0], L)
         dy = _wrap_d(yi - pos[k, 1], L)
         dz = zi - pos[k, 2]
-        if dx * dx + dy * dy + dz * dz < rcut2 and m < maxc:
+        r2 = dx * dx + dy * dy + dz * dz
+        if r2 < rcut2 and m < maxc:
             cand[m] = k
+            gx[m] = dx
+            gy[m] = dy
+            gz[m] = dz
+            gr2[m] = r2
             m += 1
     return m
 
@@ -333,9 +680,31 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     skin : float
         > 0: find neighbours from Verlet lists of radius (reach + skin),
         rebuilt when a sphere may have moved skin / 2 since the last build;
-        0: from the cell list (27 cells).  Both give the same candidates; only
-        their order differs, which can matter only when one move overlaps two
-        spheres at once.
+        0 (the default everywhere): the candidates of the 27-cell scan
+        (:func:`_gather`), in its order, found from neighbour lists (below);
+        < 0: by the 27-cell scan itself (the reference the lists are tested
+        against; same results, slower).  Verlet and cell candidates are the
+        same spheres; only their order differs, which can matter only when
+        one move overlaps two spheres at once.
+
+    Candidates (skin = 0).  Each sphere's candidates are the spheres within
+    ``rcut`` of it, in the order of the 27-cell scan of the cell list built at
+    the sweep's start.  They are found from per-sphere neighbour lists of
+    radius rv = rcut + LIST_SKIN instead (:func:`_gather_list`: same distance
+    test, same arithmetic, sorted by :func:`_scan_key`), which gives the same
+    candidates in the same order as long as every sphere within rcut is in
+    the list.  That holds because (i) a rebuild of i's list takes every sphere
+    within rv of i then and inserts i into their lists; (ii) a list is rebuilt
+    before a move that could take its owner's path since the last rebuild
+    past LIST_SKIN / 2 (and right after one that did); so for a pair not in
+    the lists the distance at the later of the two rebuilds was >= rv, and
+    since then each has moved at most LIST_SKIN / 2 along its path: the
+    distance is still >= rcut.  A rebuild scans the cells within reach + two
+    moves of the owner (the cells are those of the sweep's start and each
+    sphere moves at most once per sweep); a move longer than 2 s (1 + noise)
+    or a list overflow switches the lists off for the rest of the call (the
+    cell scan gives the same candidates).  Small boxes (2 (rv + 4 s (1 +
+    noise)) + L / nc > L) use the cell scan.
 
     The call ends after a sweep in which nobody moved *and* every sphere was
     checked (if the last sweep skipped stable spheres, one more full sweep
@@ -360,12 +729,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     ctol2 = (2.0 * (1.0 + CONTACT_TOL)) ** 2
     otol2 = (2.0 * (1.0 - OVERLAP_TOL)) ** 2
     maxc = 96
-    cand = np.empty(maxc, np.int64)
+    nbuf = max(maxc, LIST_MAX) + 1  # the gathers write one place past the last kept candidate
+    cand = np.empty(nbuf, np.int64)
     nrm = np.empty((maxc, 3))
     v = np.empty(3)
     act = np.empty(3, np.int64)
     cidx = np.empty(maxc, np.int64)
-    zmax_cells = 1 << 40
     n_inhibited = 0
     n_undone = 0
     sweeps = 0
@@ -376,6 +745,44 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     acc_max = np.inf
     nbr = np.empty((1, 1), np.int64)
     cnt = np.zeros(1, np.int64)
+    # the cell list (the same cells and order as build_cells), rebuilt at the start of a sweep when a
+    # sphere changed cell in the sweep before; sized for the starting pile (grown if ever needed)
+    zmax0 = 0.0
+    for i in range(n):
+        if pos[i, 2] > zmax0:
+            zmax0 = pos[i, 2]
+    start = np.zeros(nc * nc * (int(zmax0 / cs) + 2) + 1, np.int64)
+    items = np.empty(n, np.int64)
+    slot = np.empty(n, np.int64)
+    cix = np.empty(n, np.int64)
+    ciy = np.empty(n, np.int64)
+    ciz = np.empty(n, np.int64)
+    xs = np.empty(n)
+    ys = np.empty(n)
+    zs = np.empty(n)
+    # separations of the candidates (filled by the gathers)
+    gx = np.empty(nbuf)
+    gy = np.empty(nbuf)
+    gz = np.empty(nbuf)
+    gr2 = np.empty(nbuf)
+    keys = np.empty(nbuf, np.int64)
+    cand_l = np.empty(nbuf, np.int64)
+    # neighbour lists (the exact candidates, see the docstring): radius rv = rcut + LIST_SKIN; a sphere's
+    # list is rebuilt before a move that could take its path since the last rebuild past LIST_SKIN / 2
+    # (and after one that did); a move longer than mv_max (never seen) switches them off
+    mv_max = 2.0 * smax + 1e-9
+    rv = rcut + LIST_SKIN
+    reach = rv + 2.0 * mv_max + 1e-6
+    use_lists = (not use_verlet) and skin >= 0.0 and 2.0 * reach + cs <= L
+    nl = n if use_lists else 1
+    lnbr = np.empty((nl, LIST_MAX), np.int64)
+    lcnt = np.zeros(nl, np.int64)
+    ldirty = np.ones(nl, np.uint8)
+    lpath = np.full(nl, np.inf)
+    rv2 = rv * rv
+    half_skin = 0.5 * LIST_SKIN
+    cells_stale = True
+    nz = 0
     while True:
         if sweeps >= max_sweeps:
             any_mobile = False
@@ -385,7 +792,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                     break
             capped = any_mobile
             break
-        start, items, cell_of, nz = build_cells(pos, L, nc, cs, zmax_cells)
+        if cells_stale:
+            nz = _build_sorted(pos, nc, cs, start, items, slot, cix, ciy, ciz, xs, ys, zs)
+            if nz < 0:  # a sphere rose above the starting pile: more layers
+                start = np.zeros(nc * nc * (1 - nz) + 1, np.int64)
+                nz = _build_sorted(pos, nc, cs, start, items, slot, cix, ciy, ciz, xs, ys, zs)
+            cells_stale = False
         if use_verlet and acc_max + smax_b > 0.5 * skin:
             nbr, cnt, okv = build_verlet(pos, L, rcut + skin, 64)
             if not okv:
@@ -399,6 +811,7 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                 break
         sweeps += 1
         nmoved = 0
+        hsweep = _uniform_prefix(seed, STREAM_NOISE, tap, sweeps)
         for q0 in range(n):
             i = items[q0]
             if mobile[i] == 0 or frozen[i] != 0:
@@ -409,17 +822,29 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             if zi <= 1.0 + 1e-12:
                 mobile[i] = 0  # on the floor: supported (no friction, gravity has no tangential part)
                 continue
+            if use_lists and (ldirty[i] or lpath[i] + smax > half_skin):
+                if not _rebuild_list(i, L, nc, cs, nz, start, items, slot, cix, ciy, ciz, xs, ys, zs,
+                                     rv2, reach, lnbr, lcnt, ldirty):
+                    use_lists = False  # overflow (never seen): cell gathers from now on
+                lpath[i] = 0.0
+            # the candidates: every sphere within rcut, in the order of the 27-cell scan (_gather)
             if use_verlet:
-                m = _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, maxc)
+                m = _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, gx, gy, gz, gr2, maxc)
+            elif use_lists:
+                m = _gather_list(i, pos, L, nc, n, lnbr, lcnt, cix, ciy, ciz, rcut2, cand_l, gx, gy, gz,
+                                 gr2, keys, maxc)
+                for q in range(m):  # (a separate buffer: measurably faster than gathering into cand)
+                    cand[q] = cand_l[q]
             else:
-                m = _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc)
+                m = _gather_cells(i, pos, L, nc, nz, start, items, slot, cix, ciy, ciz, xs, ys, zs, rcut2,
+                                  cand, gx, gy, gz, gr2, maxc)
             nct = 0
             for q in range(m):
                 k = cand[q]
-                dx = _wrap_d(xi - pos[k, 0], L)
-                dy = _wrap_d(yi - pos[k, 1], L)
-                dz = zi - pos[k, 2]
-                r2 = dx * dx + dy * dy + dz * dz
+                dx = gx[q]
+                dy = gy[q]
+                dz = gz[q]
+                r2 = gr2[q]
                 if r2 < ctol2:
                     r = np.sqrt(r2)
                     nrm[nct, 0] = dx / r
@@ -471,9 +896,9 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             if noise > 0.0:
                 # Mehta-Barker-like random move: s v*/|v*| plus a vector uniform in the ball of
                 # radius noise * s; refused (deterministic move kept) if it goes up or into a contact
-                u1 = uniform(seed, 2, tap, sweeps, 3 * i)
-                u2 = uniform(seed, 2, tap, sweeps, 3 * i + 1)
-                u3 = uniform(seed, 2, tap, sweeps, 3 * i + 2)
+                u1 = _uniform_tail(hsweep, 3 * i)
+                u2 = _uniform_tail(hsweep, 3 * i + 1)
+                u3 = _uniform_tail(hsweep, 3 * i + 2)
                 cth = 2.0 * u1 - 1.0
                 sth = np.sqrt(max(0.0, 1.0 - cth * cth))
                 ph = 2.0 * np.pi * u2
@@ -503,14 +928,13 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                 if tf < tmin:
                     tmin = tf
             for q in range(m):
-                k = cand[q]
-                dx = _wrap_d(xi - pos[k, 0], L)
-                dy = _wrap_d(yi - pos[k, 1], L)
-                dz = zi - pos[k, 2]
+                dx = gx[q]
+                dy = gy[q]
+                dz = gz[q]
                 b = dx * ux + dy * uy + dz * uz
                 if b >= 0.0:
                     continue
-                c = dx * dx + dy * dy + dz * dz - 4.0
+                c = gr2[q] - 4.0
                 if c <= 4.0 * 2.0 * CONTACT_TOL + 1e-300:
                     continue  # a contact: rolling along it, handled by the projection
                 disc = b * b - uu * c
@@ -569,8 +993,10 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                     ny += f * dy
                     nzp += f * dz
                 # and out of any other overlap
+                clean = True
                 for _ in range(3):
                     worst = 0.0
+                    clean = True
                     for q in range(m):
                         k = cand[q]
                         dx = _wrap_d(nx - pos[k, 0], L)
@@ -578,6 +1004,7 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                         dz = nzp - pos[k, 2]
                         r2 = dx * dx + dy * dy + dz * dz
                         if r2 < 4.0:
+                            clean = False
                             r = np.sqrt(r2)
                             f = 2.0 / r - 1.0
                             nx += f * dx
@@ -587,10 +1014,12 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                                 worst = 2.0 - r
                     if nzp < 1.0:
                         nzp = 1.0
+                        clean = False
                     if worst < 1e-15:
                         break
                 bad = False
-                for q in range(m):
+                # a pass that found no overlap changed nothing: the check below would find none either
+                for q in range(0 if clean else m):
                     k = cand[q]
                     dx = _wrap_d(nx - pos[k, 0], L)
                     dy = _wrap_d(ny - pos[k, 1], L)
@@ -639,10 +1068,32 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             pos[i, 0] = nx
             pos[i, 1] = ny
             pos[i, 2] = nzp
+            qs = slot[i]
+            xs[qs] = nx
+            ys[qs] = ny
+            zs[qs] = nzp
+            if not cells_stale:
+                # the cell list stays exact for the next sweep unless a sphere changes cell
+                jx = min(max(int(nx / cs), 0), nc - 1)
+                jy = min(max(int(ny / cs), 0), nc - 1)
+                jz = max(int(nzp / cs), 0)
+                if jx != cix[i] or jy != ciy[i] or jz != ciz[i]:
+                    cells_stale = True
             nmoved += 1
-            acc[i] += np.sqrt(mx * mx + my * my + mz * mz)
+            mv = np.sqrt(mx * mx + my * my + mz * mz)
+            acc[i] += mv
             if acc[i] > acc_max:
                 acc_max = acc[i]
+            if use_lists:
+                if mv > mv_max:
+                    use_lists = False  # a longer move than the lists allow for: cell gathers from now on
+                else:
+                    lpath[i] += mv
+                    if lpath[i] > half_skin:  # rare: a move a little longer than smax
+                        if not _rebuild_list(i, L, nc, cs, nz, start, items, slot, cix, ciy, ciz, xs, ys, zs,
+                                             rv2, reach, lnbr, lcnt, ldirty):
+                            use_lists = False
+                        lpath[i] = 0.0
             if wake_all:
                 for q in range(m):
                     k = cand[q]

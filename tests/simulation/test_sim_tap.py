@@ -123,6 +123,43 @@ def test_bit_identical_with_one_and_two_threads():
     np.testing.assert_array_equal(res[0], res[1])
 
 
+def _kernel_taps(pos, L, nc, skin, taps, noise, inhibit):
+    """Settle ``pos`` (tap 0) and tap it ``taps`` times with the kernels alone; all the returns."""
+    pos = pos.copy()
+    n = len(pos)
+    img = np.zeros((n, 2), np.int32)
+    out = []
+    for tap in range(taps + 1):
+        pre = pos.copy()
+        pre[:, :2] += L * img
+        if tap:
+            pos[:, 2] = 1.0 + (pos[:, 2] - 1.0) * 1.05
+        dstar = np.full(n, 0.3 if inhibit and tap else np.inf)
+        out.append(K.settle(pos, img, L, nc, 0.02, noise, np.uint64(5), tap, 10 ** 6, np.ones(n, np.uint8),
+                            np.zeros(n, np.uint8), pre, dstar, False, skin))
+    return pos, img, out
+
+
+@pytest.mark.parametrize("noise,inhibit", [(0.01, False), (0.0, False), (0.3, True)])
+def test_neighbour_lists_give_the_cell_scan_result_bit_for_bit(noise, inhibit):
+    # box 12 R: large enough for the neighbour lists (2 (rv + 4 s (1 + noise)) + L / nc <= L), which
+    # settle uses by default (skin 0); skin < 0 is the plain 27-cell scan they must reproduce exactly
+    L = 12.0
+    nc = cell_columns(SimConfig(box=L, noise=noise))
+    smax = 0.02 * (1 + noise)
+    assert 2 * (2 + 2.5 * smax + K.LIST_SKIN + 4 * smax) + L / nc <= L
+    gas, ok = K.random_gas(600, L, 60.0, np.uint64(9))
+    assert ok
+    a = _kernel_taps(gas, L, nc, 0.0, 6, noise, inhibit)
+    b = _kernel_taps(gas, L, nc, -1.0, 6, noise, inhibit)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    assert a[2] == b[2]
+    assert not any(r[1] for r in a[2])  # none capped
+    if inhibit:
+        assert sum(r[2] for r in a[2]) > 0  # the inhibition path was exercised
+
+
 def test_noise_changes_the_outcome_and_seed_reproduces_it():
     a = _small(noise=0.5, seed=1)[1].pos
     b = _small(noise=0.5, seed=1)[1].pos
