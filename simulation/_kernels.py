@@ -163,9 +163,17 @@ def _gather(i, pos, L, nc, nz, start, items, cell_of, rcut2, cand, maxc):
         if jz < 0 or jz >= nz:
             continue
         for ddy in range(-1, 2):
-            jy = (iy + ddy) % nc
+            jy = iy + ddy
+            if jy < 0:
+                jy += nc
+            elif jy >= nc:
+                jy -= nc
             for ddx in range(-1, 2):
-                jx = (ix + ddx) % nc
+                jx = ix + ddx
+                if jx < 0:
+                    jx += nc
+                elif jx >= nc:
+                    jx -= nc
                 cc = (jz * nc + jy) * nc + jx
                 for q in range(start[cc], start[cc + 1]):
                     k = items[q]
@@ -486,7 +494,7 @@ def _gather_list(i, pos, L, nc, n, nbr, cnt, cix, ciy, ciz, rcut2, cand, gx, gy,
     return mm
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def descent_direction(nrm, m, out, act):
     """Constrained steepest descent v* = argmin |v - g|^2 subject to n_k . v >= 0.
 
