@@ -14,14 +14,19 @@ def _track(args) -> int:
     seq = open_sequence(args.seq, voxel_um=args.voxel_um, diameter_um=args.diameter_um, channel=args.channel,
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
-    fit_bin = args.fit_bin or (1, 1, 1)
+    preset = {}
+    if args.fast:
+        from .config import FAST
+
+        preset = {k: v for k, v in FAST.items() if k != "fit_bin"}
+    fit_bin = args.fit_bin or ("auto" if args.fast else (1, 1, 1))
     if fit_bin == "auto":
         from .refine import auto_fit_bin
 
         fit_bin = auto_fit_bin(0.5 * (args.diameter_um or seq.diameter_um or 600.0), seq.voxel_um)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
                       warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um,
-                      fit_bin=fit_bin)
+                      fit_bin=fit_bin, **preset)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
     if args.plot and len(res.positions):
         from .plots import overlay_slices
@@ -90,6 +95,9 @@ def register(sub) -> None:
     p.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
                         "default 1)")
+    p.add_argument("--fast", action="store_true",
+                   help="the fast preset (tracking.config.FAST): fits on block means of ~R/6 (--fit-bin auto), "
+                        "2 cold sweeps, 1 warm sweep, no settling; ~9x faster, errors ~2x the default's")
     p.add_argument("--fit-bin", type=_ints(3, auto=True), metavar="BZ,BY,BX",
                    help="refine on block means of BZ x BY x BX voxels, or 'auto' (blocks of ~R/6: 2,4,4 for 600 "
                         "um beads on 24x12x12 um voxels): every photon kept, ~30x faster refinement, errors "

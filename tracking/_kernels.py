@@ -431,12 +431,15 @@ def unexplained_mask(norm, origin, voxel, centres, radii, sxy, sz, wall_dark, da
     The model darkness is the container glass ``wall_dark`` (Y, X; or an empty
     (0, 0) array) plus the blurred balls, summed in bead order as
     :func:`render_model` does; a voxel stops being looked at once it is bright
-    or explained (darkness is never negative, so the partial sum decides), so
-    only the dark voxels near beads cost a profile.  ``out`` (Z, Y, X) bool.
+    or explained (darkness is never negative, so the partial sum decides), and
+    a voxel inside a ball is explained by it alone, so only the dark voxels
+    between the balls cost a profile.  ``out`` (Z, Y, X) bool.
     """
     nz, ny, nx = norm.shape
     n = centres.shape[0]
     reach = 5.0 * max(sxy, sz)
+    smin = min(sxy, sz)
+    kc_max = max(sxy, sz) ** 2 / (max(smin, 1e-12) * _SQRT2PI)
     has_wall = wall_dark.shape[0] > 0
     for kk in prange(nz):
         z = origin[0] + kk * voxel[0]
@@ -450,18 +453,33 @@ def unexplained_mask(norm, origin, voxel, centres, radii, sxy, sz, wall_dark, da
                         out[kk, jj, ii] = False
         for j in range(n):
             rr = radii[j] + reach
-            if abs(z - centres[j, 0]) >= rr:
+            dzj = z - centres[j, 0]
+            rz2 = rr * rr - dzj * dzj   # the ball's reach in this slice: a disk (beyond it _ball_dark is 0)
+            if rz2 <= 0.0:
                 continue
-            j0 = max(0, int(math.floor((centres[j, 1] - rr - origin[1]) / voxel[1])))
-            j1 = min(ny, int(math.ceil((centres[j, 1] + rr - origin[1]) / voxel[1])) + 1)
-            i0 = max(0, int(math.floor((centres[j, 2] - rr - origin[2]) / voxel[2])))
-            i1 = min(nx, int(math.ceil((centres[j, 2] + rr - origin[2]) / voxel[2])) + 1)
+            ry = math.sqrt(rz2)
+            # a voxel inside ball j (distance < R) has a dark fraction >= m(R) >= 1/2 - kc / R (ball_profile:
+            # kc = sc2 / (s sqrt(2 pi)) <= smax^2 / (smin sqrt(2 pi))): where that bound reaches explained_min the
+            # voxel is explained whatever the other beads add, without evaluating the profile
+            core = 0.5 - kc_max / max(radii[j], 1e-12) >= explained_min
+            core2 = rr * rr - radii[j] * radii[j]   # rx2 - dx^2 > core2  <=>  distance < R
+            j0 = max(0, int(math.floor((centres[j, 1] - ry - origin[1]) / voxel[1])))
+            j1 = min(ny, int(math.ceil((centres[j, 1] + ry - origin[1]) / voxel[1])) + 1)
             for jj in range(j0, j1):
                 y = origin[1] + jj * voxel[1]
+                rx2 = rz2 - (y - centres[j, 1]) ** 2
+                if rx2 <= 0.0:
+                    continue
+                rx = math.sqrt(rx2)
+                i0 = max(0, int(math.floor((centres[j, 2] - rx - origin[2]) / voxel[2])))
+                i1 = min(nx, int(math.ceil((centres[j, 2] + rx - origin[2]) / voxel[2])) + 1)
                 for ii in range(i0, i1):
                     if not out[kk, jj, ii]:
                         continue
                     x = origin[2] + ii * voxel[2]
+                    if core and rx2 - (x - centres[j, 2]) ** 2 > core2:
+                        out[kk, jj, ii] = False   # inside the ball: its darkness alone is enough
+                        continue
                     acc[jj, ii] += _ball_dark(z, y, x, j, centres, radii, sxy, sz, reach)
                     if acc[jj, ii] >= explained_min:
                         out[kk, jj, ii] = False

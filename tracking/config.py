@@ -13,7 +13,13 @@ from acquisition.errors import ParameterError
 class AccuracyWarning(UserWarning):
     """The tracker ran, but the scene limits its accuracy (coarse voxels, wide PSF, noise, saturation)."""
 
-__all__ = ["TrackConfig"]
+__all__ = ["TrackConfig", "FAST"]
+
+#: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
+#: (``"auto"``: :func:`tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
+#: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation: centre
+#: RMSE ~0.0002/0.0002/0.0003 D (defaults 0.0001) at ~1/9 of the tracking time.
+FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
 
 
 @dataclass(frozen=True)

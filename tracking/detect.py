@@ -151,8 +151,9 @@ def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 
         None when no wall is in the field of view (the step is then skipped).
     """
     img = image[None] if image.ndim == 2 else image
-    # a stack's per-voxel percentiles from a quarter of its voxels (all of a 240 x 500 x 500 stack: 1 s)
-    lv = fluid_levels(img[:, ::2, ::2] if img.shape[0] > 1 and img[0].size > 4 * 65536 else img)
+    # the levels from percentiles of 4 x 4 pixel means (per-voxel percentiles of a 240 x 500 x 500 stack took
+    # 0.6 s, of a quarter of its voxels 0.1 s per call)
+    lv = fluid_levels(img, block=4 if min(img.shape[1:]) >= 16 else 1)
     f = normalise(img, lv)
     brightest = f.max(axis=0) if img.shape[0] > 1 else f[0]
     brightest = ndi.uniform_filter(brightest, size=5)

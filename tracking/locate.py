@@ -343,24 +343,35 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     # the median on every tap, and judged against the median alone they were dropped and re-detected each tap
     chi_prev = prev["chi"].to_numpy(float) if "chi" in prev.columns else np.full(len(c0), np.nan)
 
+    # a residual above lost_chi times the reference gets the bead and its neighbours refitted; it is dropped as lost
+    # when the excess over the reference exceeds what lost_chi allows on single voxels: on block means of n voxels
+    # the noise variance is n times smaller while a smooth model error stays, so the excess in noise units grows
+    # n-fold (a bead that moved 5 um beside neighbours fitted once showed 1.6x its previous residual on 2x4x4
+    # blocks and was dropped and re-detected every tap)
+    n_block = float(np.prod(config.fit_bin))
+    allow2 = 1.0 + n_block * (config.lost_chi**2 - 1.0)
+
     def judge(r):
         moved = np.linalg.norm(r.centres - c0, axis=1)
         med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
         ref = np.fmax(med, np.nan_to_num(chi_prev, nan=med))
-        return _plausible(r, radius_um, lo, hi), r.rms > config.lost_chi * ref, moved
+        return _plausible(r, radius_um, lo, hi), r.rms**2 > allow2 * ref**2, moved, r.rms > config.lost_chi * ref
 
-    plausible, misfit, moved = judge(res)
-    suspicious = ~plausible | misfit | (moved > 0.05 * radius_um)
+    plausible, misfit, moved, poor = judge(res)
+    suspicious = ~plausible | poor | (moved > 0.05 * radius_um)
     if suspicious.any():
-        # refit the suspicious beads and their neighbours together (a moved bead misleads its neighbours' fits)
-        start = np.where(plausible[:, None], res.centres, c0)
-        start_r = np.where(plausible, res.radii, r0)
-        near = _around(start, suspicious, 2.2 * radius_um)
-        res2 = refine_stack(fimg, start, start_r, n_sweeps=2, active=near, levels=res.levels, **kw)
-        _keep_frozen_stats(res2, res, near)
-        res = res2
-        n_refit += int(near.sum())
-        plausible, misfit, moved = judge(res)
+        # refit the suspicious beads and their neighbours together (a moved bead misleads its neighbours' fits);
+        # fits that did not converge to a bead (a jumped bead's old place holds fluid or another bead) are left
+        # out of the model meanwhile: kept, their ball misled the neighbours' refits, which were then dropped and
+        # re-detected as well (stay: lost, and re-detected where the image still has a bead)
+        near = _around(np.where(plausible[:, None], res.centres, c0), suspicious, 2.2 * radius_um)
+        stay = np.flatnonzero(plausible)
+        sub = _subset(res, stay)
+        res2 = refine_stack(fimg, sub.centres, sub.radii, n_sweeps=2, active=near[stay], levels=sub.levels, **kw)
+        _keep_frozen_stats(res2, sub, near[stay])
+        res = _merge(res, res2, stay)
+        n_refit += int(near[stay].sum())
+        plausible, misfit, moved, _ = judge(res)
         lap("suspicious_refit")
     ok = plausible & ~misfit & (moved < 0.5 * radius_um)
     n_lost = int((~ok).sum())
@@ -448,6 +459,23 @@ def _pad(res, n):
     return RefineResult(grow(res.centres, np.nan), grow(res.radii, np.nan), grow(res.sigma, np.nan),
                         grow(res.levels, np.nan), grow(res.rms, np.nan), grow(res.nvox, 0), res.sweeps,
                         res.noise, None if res.contrast_z is None else grow(res.contrast_z, np.nan))
+
+
+def _merge(full, part, idx):
+    """``full`` with rows ``idx`` replaced by the rows of ``part`` (a refit of that subset)."""
+    from .refine import RefineResult
+
+    def put(a, b):
+        a = a.copy()
+        a[idx] = b
+        return a
+
+    cz = None
+    if full.contrast_z is not None and part.contrast_z is not None:
+        cz = put(full.contrast_z, part.contrast_z)
+    return RefineResult(put(full.centres, part.centres), put(full.radii, part.radii), put(full.sigma, part.sigma),
+                        put(full.levels, part.levels), put(full.rms, part.rms), put(full.nvox, part.nvox),
+                        max(full.sweeps, part.sweeps), full.noise, cz)
 
 
 def _keep_frozen_stats(new, old, active):

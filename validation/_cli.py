@@ -40,8 +40,18 @@ def _validate(args) -> int:
 
     from .validate import markdown_table, validate
 
+    preset = {}
+    fit_bin = args.fit_bin or (1, 1, 1)
+    if args.fast:
+        from acquisition import open_sequence
+        from tracking.config import FAST
+        from tracking.refine import auto_fit_bin
+
+        seq = open_sequence(args.seq)
+        preset = {k: v for k, v in FAST.items() if k != "fit_bin"}
+        fit_bin = args.fit_bin or auto_fit_bin(0.5 * (seq.diameter_um or 600.0), seq.voxel_um)
     cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
-                      fit_bin=args.fit_bin or (1, 1, 1))
+                      fit_bin=fit_bin, **preset)
     res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
     print(markdown_table(res.summary()))
     print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")
@@ -81,6 +91,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
     v.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement; default 1)")
+    v.add_argument("--fast", action="store_true",
+                   help="track with the fast preset (tracking.config.FAST; as tapjump track --fast)")
     v.add_argument("--fit-bin", type=_ints(3), metavar="BZ,BY,BX",
                    help="refine on block means of BZ x BY x BX voxels (e.g. 2,4,4; default 1,1,1)")
     v.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")

@@ -44,6 +44,8 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from tracking.config import FAST as _FAST
+
 __all__ = ["BenchTrackConfig", "SCENES", "SETTINGS", "trackpy_baseline", "run_tracker", "render_scene",
            "bench_track", "add_arguments", "run"]
 
@@ -65,9 +67,8 @@ SETTINGS = {
     "stride 2": {"stride": 2},
     # fits on block means of ~R/6 per axis ("auto": 2 x 4 x 4 voxels on the 24 x 12 x 12 um scenes), two cold
     # sweeps, one warm sweep, no settling sweeps: ~30x fewer voxel evaluations per sweep
-    "fast": {"fit_bin": "auto", "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 0.0},
-    "fast, psf given": {"fit_bin": "auto", "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 0.0,
-                        "psf_sigma_um": "psf"},
+    "fast": dict(_FAST),
+    "fast, psf given": {**_FAST, "psf_sigma_um": "psf"},
     "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # session 4's fast setting
     "one warm sweep": {"warm_sweeps": 1},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
@@ -377,6 +378,14 @@ def run_tracker(seq, *, config=None, out=None, progress: bool = False):
     return res, secs, modes, msgs, wall
 
 
+def _config_changes(cfg) -> dict:
+    """The fields of a TrackConfig that differ from the defaults (what a row's setting changed)."""
+    from tracking import TrackConfig
+
+    base = TrackConfig().to_dict()
+    return {k: v for k, v in cfg.to_dict().items() if base.get(k) != v}
+
+
 def tracker_config(setting: str, render_params):
     """The :class:`tracking.TrackConfig` of ``SETTINGS[setting]`` for a scene rendered with ``render_params``."""
     from tracking import TrackConfig
@@ -451,9 +460,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
     row = {"method": f"tapjump {setting}", "first_tap_s": _median(firsts), "later_tap_s": _median(laters),
            "link_s": max(0.0, _median([w - f - (lt if math.isfinite(lt) else 0) * (len(seq) - 1)
                                        for w, f, lt in zip(walls, firsts, laters)])),
-           "modes": ",".join(modes), "config": json.dumps({k: v for k, v in cfg.to_dict().items()
-                                                           if k in ("n_sweeps", "n_iter", "warm_start",
-                                                                    "warm_sweeps", "psf_sigma_um")}),
+           "modes": ",".join(modes), "config": json.dumps(_config_changes(cfg)),
            "warnings": "; ".join(msgs), "first_tap_stage_s": json.dumps({k: round(v, 2) for k, v in
                                                                         (stage0 or {}).items()}),
            "later_tap_stage_s": json.dumps(_stage_medians(later_taps)),

@@ -176,3 +176,15 @@ def test_a_stage_shift_is_registered_and_the_beads_followed(tmp_path):
     err = _matched_errors(pos, traj)
     assert np.sqrt((err**2).mean(axis=0)).max() < 0.6
     assert len(res.jumps) == 0
+
+
+def test_track_cli_fast_preset_records_its_settings(tmp_path, capsys):
+    from validation.cli import main
+
+    seq = _write(tmp_path, _scene(n_taps=2))
+    assert main(["track", str(seq), "--out", str(tmp_path / "out"), "--fast", "--psf-um", "24,12", "-q"]) == 0
+    cfg = json.loads((tmp_path / "out" / "run.json").read_text())["config"]
+    # fit_bin 'auto': blocks of at most R/6 = 50 um on 24 x 12 x 12 um voxels
+    assert cfg["fit_bin"] == [2, 4, 4] and cfg["warm_sweeps"] == 1 and cfg["n_sweeps"] == 2
+    assert cfg["settle_sigma"] == 0.0
+    assert "16 positions of 8 beads" in capsys.readouterr().out
