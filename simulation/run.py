@@ -346,6 +346,38 @@ class Run:
         from .packing import phi_profile
         return phi_profile(self.positions(frame), self.L, dz=dz)
 
+    def jumps_by_region(self, threshold_D: float = 0.25,
+                        bins=((1, 250), (251, 1000), (1001, 2000), (2001, 4000), (4001, 7000), (7001, 10000)),
+                        surface_R: float = 6.0, top_R: float = 2.0) -> pd.DataFrame:
+        """Jumps (net per-tap displacement >= ``threshold_D``, dz < 0) by where they start, per range of taps.
+
+        The region is that of the centre before the tap, against the previous
+        tap's ``phi.csv`` row: ``floor`` (z < 3 R), ``near floor`` (below the bulk
+        slab's ``bulk_lo_R``), ``surface`` (above ``h_surface_R - surface_R``),
+        else ``bulk``; ``top layer`` counts the surface jumps within ``top_R`` of
+        ``h_surface_R``.  Columns: ``taps`` (a-b), the four regions, ``top layer``,
+        ``all``; a last row ``all`` sums the whole run.
+        """
+        j = self.jumps
+        j = j[(j["d_D"] >= threshold_D) & (j["dz_D"] < 0)]
+        before = self.phi.set_index("tap").shift(1).reindex(j["tap"].to_numpy())
+        z = j["z_before"].to_numpy(float)
+        hs = before["h_surface_R"].to_numpy(float)
+        lo = before["bulk_lo_R"].to_numpy(float)
+        region = np.where(z < 3.0, "floor", np.where(z < lo, "near floor",
+                                                     np.where(z <= hs - surface_R, "bulk", "surface")))
+        top = z > hs - top_R
+        tap = j["tap"].to_numpy()
+        rows = []
+        for label, m in [(f"{a}-{b}", (tap >= a) & (tap <= b)) for a, b in bins] + [("all", tap >= 1)]:
+            row = {"taps": label}
+            for name in ("floor", "near floor", "bulk", "surface"):
+                row[name] = int((region[m] == name).sum())
+            row["top layer"] = int(top[m].sum())
+            row["all"] = int(m.sum())
+            rows.append(row)
+        return pd.DataFrame(rows)
+
     def frame_of_tap(self, tap: int) -> int:
         """Index of the frame holding the packing after ``tap``."""
         idx = np.flatnonzero(self.taps == tap)

@@ -1,6 +1,7 @@
 """Run directories: the file contract, exact resume, corrupted checkpoints, the CLI."""
 
 import json
+from pathlib import Path
 import subprocess
 import sys
 
@@ -173,3 +174,22 @@ def test_sweep_runs_independent_tasks_and_summarizes(tmp_path):
         single = simulate(c, tmp_path / f"single_{c.eps}_{c.seed}", progress=False)
         row = df[(df["eps"] == c.eps) & (df["seed"] == c.seed)].iloc[0]
         assert row["phi_final"] == pytest.approx(load_run(single).phi["phi_bulk"].iloc[-1])
+
+
+def test_jumps_by_region_uses_the_previous_taps_surface_and_slab():
+    import pandas as pd
+
+    from simulation.run import Run
+    from simulation.tap import SimConfig
+
+    phi = pd.DataFrame({"tap": [0, 1, 2, 3], "h_surface_R": [30.0, 29.0, 28.0, 27.0], "bulk_lo_R": 4.0})
+    # before tap 2 the surface stood at 29 R (tap 1's row): 22.5 R is bulk, 23.9 R surface, 27.5 R its top layer
+    jumps = pd.DataFrame({"tap": [1, 2, 2, 2, 3, 3, 3], "sphere": range(7),
+                          "z_before": [2.0, 22.5, 23.9, 27.5, 3.5, 10.0, 10.0],
+                          "d_D": [0.3, 0.3, 0.3, 0.3, 0.3, 0.3, 0.2], "dz_D": [-0.1, -0.1, -0.1, -0.1, -0.1, 0.1, -0.1]})
+    run = Run(Path("."), {}, SimConfig(n=8, box=8.0), phi, jumps)
+    t = run.jumps_by_region(bins=((1, 2), (3, 3))).set_index("taps")
+    assert t.loc["1-2", ["floor", "near floor", "bulk", "surface", "top layer", "all"]].tolist() == [1, 0, 1, 2, 1, 4]
+    # tap 3: one near the floor; the upward move and the 0.2 D move are no jumps
+    assert t.loc["3-3", ["near floor", "all"]].tolist() == [1, 1]
+    assert t.loc["all", "all"] == 5
