@@ -98,6 +98,15 @@ def _wrap_d(d, L):
     return d
 
 
+@njit(cache=True, inline="always")
+def _cell_of(x, y, z, cs, nc, nz):
+    """Cell (ix, iy, iz) of a centre, clamped to the nc x nc x nz grid of side cs."""
+    ix = min(max(int(x / cs), 0), nc - 1)
+    iy = min(max(int(y / cs), 0), nc - 1)
+    iz = min(max(int(z / cs), 0), nz - 1)
+    return ix, iy, iz
+
+
 @njit(cache=True)
 def build_cells(pos, L, nc, cs, zmax_cells):
     """Counting-sort the spheres into columns ``nc x nc`` and layers of side ``cs``.
@@ -117,21 +126,7 @@ def build_cells(pos, L, nc, cs, zmax_cells):
     cell_of = np.empty(n, np.int64)
     count = np.zeros(ncell + 1, np.int64)
     for i in range(n):
-        ix = int(pos[i, 0] / cs)
-        iy = int(pos[i, 1] / cs)
-        iz = int(pos[i, 2] / cs)
-        if ix >= nc:
-            ix = nc - 1
-        if iy >= nc:
-            iy = nc - 1
-        if ix < 0:
-            ix = 0
-        if iy < 0:
-            iy = 0
-        if iz >= nz:
-            iz = nz - 1
-        if iz < 0:
-            iz = 0
+        ix, iy, iz = _cell_of(pos[i, 0], pos[i, 1], pos[i, 2], cs, nc, nz)
         c = (iz * nc + iy) * nc + ix
         cell_of[i] = c
         count[c + 1] += 1
@@ -210,21 +205,7 @@ def _build_sorted(pos, nc, cs, start, items, slot, cix, ciy, ciz, xs, ys, zs):
     for c in range(ncell + 1):
         start[c] = 0
     for i in range(n):
-        ix = int(pos[i, 0] / cs)
-        iy = int(pos[i, 1] / cs)
-        iz = int(pos[i, 2] / cs)
-        if ix >= nc:
-            ix = nc - 1
-        if iy >= nc:
-            iy = nc - 1
-        if ix < 0:
-            ix = 0
-        if iy < 0:
-            iy = 0
-        if iz >= nz:
-            iz = nz - 1
-        if iz < 0:
-            iz = 0
+        ix, iy, iz = _cell_of(pos[i, 0], pos[i, 1], pos[i, 2], cs, nc, nz)
         cix[i] = ix
         ciy[i] = iy
         ciz[i] = iz

@@ -51,31 +51,27 @@ def _jumps(args) -> int:
     return 0
 
 
-def _ints(n, auto=False):
+def _numbers(n, cast, what, auto=False, wrap=list):
     def parse(text):
         if auto and text.strip().lower() == "auto":
             return "auto"
         try:
-            vals = [int(v) for v in text.split(",")]
+            vals = [cast(v) for v in text.split(",")]
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated whole numbers") from None
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated {what}") from None
         if len(vals) != n:
-            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated whole numbers")
-        return tuple(vals)
+            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated {what}")
+        return wrap(vals)
 
     return parse
+
+
+def _ints(n, auto=False):
+    return _numbers(n, int, "whole numbers", auto, tuple)
 
 
 def _floats(n):
-    def parse(text):
-        try:
-            vals = [float(v) for v in text.split(",")]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated numbers") from None
-        if len(vals) != n:
-            raise argparse.ArgumentTypeError(f"{text!r}: give {n} comma-separated numbers")
-        return vals
-    return parse
+    return _numbers(n, float, "numbers")
 
 
 def register(sub) -> None:

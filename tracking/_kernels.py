@@ -375,6 +375,36 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
     stats_out[3] = it
 
 
+@njit(cache=True)
+def greedy_colours(nb_ptr, nb_idx, active, colour):
+    """Colour the active beads in index order with the smallest colour no neighbour has; others get -1.
+
+    ``nb_ptr``/``nb_idx`` is the CSR neighbour list; ``colour`` (N,) int64 is filled.
+    """
+    n = active.shape[0]
+    maxdeg = 0
+    for k in range(n):
+        colour[k] = -1
+        if nb_ptr[k + 1] - nb_ptr[k] > maxdeg:
+            maxdeg = nb_ptr[k + 1] - nb_ptr[k]
+    used = np.zeros(maxdeg + 2, np.bool_)
+    for k in range(n):
+        if not active[k]:
+            continue
+        for q in range(nb_ptr[k], nb_ptr[k + 1]):
+            c = colour[nb_idx[q]]
+            if 0 <= c < used.shape[0]:
+                used[c] = True
+        c = 0
+        while used[c]:
+            c += 1
+        colour[k] = c
+        for q in range(nb_ptr[k], nb_ptr[k + 1]):
+            c2 = colour[nb_idx[q]]
+            if 0 <= c2 < used.shape[0]:
+                used[c2] = False
+
+
 @njit(cache=True, parallel=True)
 def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
               n_iter, free, inner_excl, v0, v1, stride, tol, r_cap, p_out, cov_out, stats_out):

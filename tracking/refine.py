@@ -120,14 +120,12 @@ def colour_classes(nb_ptr, nb_idx, active) -> list:
     neighbours has, so the classes (and every sweep built on them) are
     deterministic.
     """
+    from . import _kernels as K
+
     n = len(active)
-    colour = np.full(n, -1, np.int64)
-    for k in np.flatnonzero(active):
-        used = {int(c) for c in colour[nb_idx[nb_ptr[k]:nb_ptr[k + 1]]] if c >= 0}
-        c = 0
-        while c in used:
-            c += 1
-        colour[k] = c
+    colour = np.empty(n, np.int64)
+    K.greedy_colours(np.ascontiguousarray(nb_ptr, np.int64), np.ascontiguousarray(nb_idx, np.int64),
+                     np.ascontiguousarray(active, np.bool_), colour)
     return [colour == c for c in range(int(colour.max()) + 1)] if n and colour.max() >= 0 else []
 
 

@@ -151,6 +151,19 @@ def test_colour_classes_are_independent_and_cover_the_active_beads():
     for cls in classes:
         for k in np.flatnonzero(cls):
             assert not cls[idx[ptr[k]:ptr[k + 1]]].any()                         # no neighbour shares its colour
+    # the kernel is the greedy colouring in index order: the same classes as its plain-Python statement
+    rng = np.random.default_rng(5)
+    cc = rng.uniform(0, 6000, (400, 3))
+    ptr, idx = neighbour_lists(cc, np.full(400, R), 300.0)
+    act = rng.random(400) < 0.8
+    want = np.full(400, -1)
+    for k in np.flatnonzero(act):
+        used = {int(v) for v in want[idx[ptr[k]:ptr[k + 1]]] if v >= 0}
+        want[k] = min(set(range(len(used) + 1)) - used)
+    got = colour_classes(ptr, idx, act)
+    assert len(got) == want.max() + 1 >= 3
+    for c, cls in enumerate(got):
+        np.testing.assert_array_equal(cls, want == c)
 
 
 def test_colour_and_jacobi_sweeps_reach_the_same_centres():
