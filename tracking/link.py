@@ -6,7 +6,9 @@ rigid shift is measured from the images (phase correlation, see
 only has to cover bead motion: 0.95 D catches jumps of up to 0.95 D, and no other
 centre can lie within 1 D of a bead (hard spheres touch at 1 D).  Compaction drift differs
 between layers, so the drift is the *median* displacement per horizontal
-layer (robust to jumpers, unlike trackpy's mean ``compute_drift``).
+layer (robust to jumpers, unlike trackpy's mean ``compute_drift``):
+:func:`tracking.analysis.msd.layer_drift` and ``remove_layer_drift``; the jump
+stage compares each step with its layer's median step (:mod:`tracking.jumps`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import warnings
 import numpy as np
 import pandas as pd
 
-__all__ = ["register_shift", "phase_spectrum", "link_taps", "layer_drift"]
+__all__ = ["register_shift", "phase_spectrum", "link_taps"]
 
 log = logging.getLogger(__name__)
 
@@ -179,22 +181,6 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
     if dup:
         raise RuntimeError(f"linking produced {dup} duplicate (tap, particle) rows")
     return df
-
-
-def layer_drift(traj: pd.DataFrame, *, diameter_um: float, layer_D: float = 1.0) -> pd.DataFrame:
-    """Median displacement per tap and layer: ``tap, layer, dx_um, dy_um, dz_um, n``.
-
-    Only consecutive images of the same particle contribute; the layer is the
-    bead's height bin (``layer_D`` thick) before the tap.
-    """
-    d = _steps(traj)
-    if d.empty:
-        return pd.DataFrame(columns=["tap", "layer", "dx_um", "dy_um", "dz_um", "n"])
-    d["layer"] = _layers(d["z_before_um"], diameter_um, layer_D, z0=float(traj["z_um"].min()))
-    g = d.groupby(["tap", "layer"])
-    out = g[["dx_um", "dy_um", "dz_um"]].median()
-    out["n"] = g.size()
-    return out.reset_index()
 
 
 def _steps(traj: pd.DataFrame) -> pd.DataFrame:
