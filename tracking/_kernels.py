@@ -611,6 +611,55 @@ def block_mean_norm(image, fz, fy, fx, dark, inv, out):
 
 
 @njit(cache=True, parallel=True)
+def slice_block_means(image, b1, b2, out1, out2):
+    """Per-slice block means of two sizes in one read of the image.
+
+    ``out1`` (Z, ceil(Y/b1), ceil(X/b1)): blocks of b1 x b1 pixels, those cut
+    by the far faces repeating the last row and column (as
+    :func:`block_mean_norm` with dark 0, inv 1); ``out2`` (Z, Y//b2, X//b2):
+    whole blocks of b2 x b2 pixels only (the rest is cut, as
+    ``fluid_levels`` does).  Both float64.
+    """
+    nz, ny, nx = image.shape
+    by1, bx1 = out1.shape[1], out1.shape[2]
+    by2, bx2 = out2.shape[1], out2.shape[2]
+    # weight of a pixel in its b1 block: the last row/column stands for the rows/columns the far face cut
+    wy = np.ones(ny)
+    wx = np.ones(nx)
+    wy[ny - 1] += by1 * b1 - ny
+    wx[nx - 1] += bx1 * b1 - nx
+    cb1 = np.empty(nx, np.int64)
+    cb2 = np.empty(nx, np.int64)
+    for ii in range(nx):
+        cb1[ii] = ii // b1
+        cb2[ii] = ii // b2 if ii < bx2 * b2 else -1
+    s1 = 1.0 / (b1 * b1)
+    s2 = 1.0 / (b2 * b2)
+    for kk in prange(nz):
+        for jb in range(by1):
+            for ib in range(bx1):
+                out1[kk, jb, ib] = 0.0
+        for jb in range(by2):
+            for ib in range(bx2):
+                out2[kk, jb, ib] = 0.0
+        for jj in range(ny):
+            j1 = jj // b1
+            j2 = jj // b2 if jj < by2 * b2 else -1
+            w = wy[jj]
+            for ii in range(nx):
+                v = float(image[kk, jj, ii])
+                out1[kk, j1, cb1[ii]] += w * wx[ii] * v
+                if j2 >= 0 and cb2[ii] >= 0:
+                    out2[kk, j2, cb2[ii]] += v
+        for jb in range(by1):
+            for ib in range(bx1):
+                out1[kk, jb, ib] *= s1
+        for jb in range(by2):
+            for ib in range(bx2):
+                out2[kk, jb, ib] *= s2
+
+
+@njit(cache=True, parallel=True)
 def normalise_slices(image, dark, inv, out):
     """``out = (image - dark[k]) * inv[k]`` slice by slice (float32 out)."""
     nz, ny, nx = image.shape

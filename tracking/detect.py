@@ -38,7 +38,8 @@ class Levels:
     fluid: np.ndarray
 
 
-def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0, block: int = 1) -> Levels:
+def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float = 98.0, block: int = 1,
+                 means=None) -> Levels:
     """Dark (bead) and fluid levels per slice from robust percentiles.
 
     The fluid level is each slice's high percentile.  The dark level of real
@@ -60,6 +61,8 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
         that voxel noise does not widen them (at SNR 2 single voxels put the
         2nd and 98th percentiles a whole contrast outside the true levels);
         blocks partly outside ``inside`` are left out.  1 uses single pixels.
+    means : ndarray (Z, Y // block, X // block), optional
+        Those block means where the caller has them (:func:`tap_blocks`).
     """
     img = image[None] if image.ndim == 2 else image
     b = int(max(1, block))
@@ -67,9 +70,13 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
         from . import _kernels as K
 
         ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
-        means = np.empty((img.shape[0], ny // b, nx // b), np.float64)
-        K.block_mean_norm(_kernel_input(img[:, :ny, :nx]), 1, b, b, np.zeros(img.shape[0]), np.ones(img.shape[0]),
-                          means)
+        if means is None:
+            means = np.empty((img.shape[0], ny // b, nx // b), np.float64)
+            K.block_mean_norm(_kernel_input(img[:, :ny, :nx]), 1, b, b, np.zeros(img.shape[0]),
+                              np.ones(img.shape[0]), means)
+        elif means.shape != (img.shape[0], ny // b, nx // b):
+            raise ValueError(f"fluid_levels: block means of shape {means.shape}, expected "
+                             f"{(img.shape[0], ny // b, nx // b)}")
         img = means
         if inside is not None:
             inside = inside[:ny, :nx].reshape(ny // b, b, nx // b, b).all(axis=(1, 3))
@@ -87,6 +94,40 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     else:
         dark[:] = np.median(dark[good]) if good.any() else np.median(dark)
     return Levels(dark, np.maximum(fluid, dark + 1e-6 * max(1.0, float(np.abs(fluid).max()))))
+
+
+def tap_blocks(image, *, radius_um: float, voxel_um, inside=None):
+    """A tap's fluid levels, its normalised block means (:func:`bin_factors`) and its raw level-block means.
+
+    One read of the stack gives both block sizes (:func:`~tracking._kernels.slice_block_means`)
+    where the coarse blocks are single-slice squares; otherwise the separate passes.
+
+    Returns
+    -------
+    levels : Levels
+        ``fluid_levels(image, inside=inside, block=level_block(...))``.
+    coarse : ndarray float32
+        ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``.
+    means : ndarray (Z, Y // b, X // b) float64 or None
+        Per-slice means of whole b x b pixel blocks, b = ``level_block`` (None
+        where the levels are taken on single pixels).
+    """
+    from . import _kernels as K
+
+    img = np.asarray(image)
+    f = bin_factors(radius_um, voxel_um)
+    b = level_block(radius_um, voxel_um)
+    if not (img.ndim == 3 and f[0] == 1 and f[1] == f[2] and b > 1 and min(img.shape[1:]) >= 4 * b):
+        lv = fluid_levels(img, inside=inside, block=b)
+        return lv, block_normalised(img, lv, f), None
+    nz, ny, nx = img.shape
+    m1 = np.empty((nz, -(-ny // f[1]), -(-nx // f[2])), np.float64)
+    m2 = np.empty((nz, ny // b, nx // b), np.float64)
+    K.slice_block_means(_kernel_input(img), int(f[1]), int(b), m1, m2)
+    lv = fluid_levels(img, inside=inside, block=b, means=m2)
+    inv = 1.0 / (lv.fluid - lv.dark)
+    coarse = ((m1 - lv.dark[:, None, None]) * inv[:, None, None]).astype(np.float32)
+    return lv, coarse, m2
 
 
 def level_block(radius_um: float, voxel_um) -> int:

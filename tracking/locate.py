@@ -225,7 +225,7 @@ def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=
 
 
 def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig, prev: pd.DataFrame | None = None,
-                 scene: SceneInfo | None = None, levels=None, coarse=None) -> TapResult:
+                 scene: SceneInfo | None = None, levels=None, coarse=None, slice_means=None) -> TapResult:
     """Find and refine every bead of one (Z, Y, X) stack.
 
     Parameters
@@ -247,6 +247,9 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     coarse : ndarray, optional
         ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``
         where the caller has it (the pipeline registers taps on it).
+    slice_means : ndarray, optional
+        Per-slice means of the level blocks (:func:`~tracking.detect.tap_blocks`),
+        from which the fit grid is made when its lateral blocks are the same size.
 
     Returns
     -------
@@ -296,7 +299,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     def grid():
         if not grid_cache:
             grid_cache.append(fit_grid(img, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
-                                       factors=config.fit_bin))
+                                       factors=config.fit_bin, slice_means=slice_means))
         return grid_cache[0]
 
     if cold:

@@ -265,13 +265,13 @@ class _BlockRunner:
             return self._section(i, tap, img, part, t0, read_s)
         shift = np.zeros(3)
         use_prev = self.prev
-        lv = norm = spec = None
+        lv = norm = spec = means = None
         if self.prev is not None and self.config.warm_start:
             if self.prev_spec is None:  # resumed after a finished tap: rebuild its image, as an unbroken run had it
                 self.prev_spec = phase_spectrum(self._coarse(seq[self.prev_index])[1])
             # the levels and block means of this tap serve the registration and the tap's own search for
             # unexplained darkness (locate_stack)
-            lv, norm = self._coarse(img)
+            lv, norm, means = self._coarse(img)
             spec = phase_spectrum(norm)
             shift = register_shift(None, norm, self._coarse_voxel, spectra=(self.prev_spec, spec),
                                    max_shift_um=self.config.max_shift_D * 2 * self.radius)
@@ -281,33 +281,32 @@ class _BlockRunner:
                 use_prev[["z_um", "y_um", "x_um"]] += shift
         res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
                            config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None,
-                           levels=lv, coarse=norm)
-        if spec is None and self.config.warm_start:   # a first (cold) tap: its spectrum for the next tap
-            from .detect import bin_factors, block_normalised
-
-            self._coarse_voxel = tuple(float(v) * b for v, b in
-                                       zip(seq.voxel_um, bin_factors(self.radius, seq.voxel_um)))
-            spec = phase_spectrum(block_normalised(img, res.levels, bin_factors(self.radius, seq.voxel_um)))
+                           levels=lv, coarse=norm, slice_means=means)
+        if spec is None and self.config.warm_start:
+            # a first (cold) tap: its spectrum for the next tap, made as a resumed run rebuilds it (with the
+            # container the tap found)
+            self.scene, self.scene_ready = res.scene, True
+            spec = phase_spectrum(self._coarse(img)[1])
         info = self._save(part, tap, res, shift, t0, read_s)
         self.prev, self.prev_spec, self.prev_index = res.beads, spec, i
         return info
 
     def _coarse(self, img):
-        """This tap's fluid levels inside the container and its normalised block means (~8 voxels per radius).
+        """This tap's fluid levels inside the container, its normalised block means (~8 voxels per radius) and
+        its raw level-block means (:func:`~tracking.detect.tap_blocks`: one read of the stack).
 
         Phase correlation on these blocks (9x fewer voxels on a 12 um grid for
         D = 600 um) places a stage shift within a fraction of a block; shifts
         under half a voxel are left to the warm fit anyway.  The levels are
         those ``locate_stack`` takes (the scene's container known from the first tap).
         """
-        from .detect import bin_factors, block_normalised, fluid_levels, level_block
+        from .detect import bin_factors, tap_blocks
 
         f = bin_factors(self.radius, self.seq.voxel_um)
         self._coarse_voxel = tuple(float(v) * b for v, b in zip(self.seq.voxel_um, f))
         c = self.scene.container if self.scene is not None else None
         inside = None if c is None else c.inside(img.shape[1:], self.seq.origin_um[1:], self.seq.voxel_um[1:])
-        lv = fluid_levels(img, inside=inside, block=level_block(self.radius, self.seq.voxel_um))
-        return lv, block_normalised(img, lv, f)
+        return tap_blocks(img, radius_um=self.radius, voxel_um=self.seq.voxel_um, inside=inside)
 
     def _save(self, part, tap, res, shift, t0, read_s=0.0):
         """Write one finished tap (beads and its record) atomically; returns the record."""

@@ -54,7 +54,7 @@ def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0) -> tupl
     return tuple(int(max(1, math.floor(block_R * float(radius_um) / float(v) + 1e-9))) for v in voxel_um)
 
 
-def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1)) -> FitGrid:
+def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_means=None) -> FitGrid:
     """The stack as block means of ``factors`` voxels, with the grid and the noise that go with them.
 
     A fit on block means keeps every photon (the variance of a mean of ``n``
@@ -76,6 +76,10 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1)) -> FitGrid
         Voxel variance model (v0, v1), ADU^2.
     factors : sequence of 3 int
         Block size (z, y, x) in voxels; clipped to the image's extent.
+    slice_means : ndarray (Z, Y // fy, X // fy), optional
+        Per-slice means of whole fy x fy pixel blocks (fy = factors[1] =
+        factors[2]) where the caller has them (:func:`tracking.detect.tap_blocks`):
+        the blocks are then their means over ``factors[0]`` slices.
 
     Returns
     -------
@@ -90,7 +94,12 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1)) -> FitGrid
     if np.all(f == 1):
         return FitGrid(img, tuple(vox), tuple(org), (float(noise[0]), float(noise[1])))
     shp = (np.asarray(img.shape) // f) * f
-    img = block_mean(img[:shp[0], :shp[1], :shp[2]], tuple(f))
+    if (slice_means is not None and f[1] == f[2]
+            and slice_means.shape == (img.shape[0], img.shape[1] // f[1], img.shape[2] // f[2])):
+        m = slice_means[:shp[0]]
+        img = m.reshape(shp[0] // f[0], f[0], *m.shape[1:]).mean(axis=1, dtype=np.float64).astype(np.float32)
+    else:
+        img = block_mean(img[:shp[0], :shp[1], :shp[2]], tuple(f))
     n = float(np.prod(f))
     return FitGrid(img, tuple(vox * f), tuple(org + 0.5 * (f - 1) * vox), (float(noise[0]) / n, float(noise[1]) / n),
                    tuple(int(b) for b in f))

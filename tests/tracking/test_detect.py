@@ -159,3 +159,23 @@ def test_wall_refinement_corrects_a_first_circle_three_pixels_out():
     norm = normalise(img, fluid_levels(img))
     cont = _refine_wall(norm, (1300.0, 1250.0), 1200.0 + 3.0 * vox[1], voxel_um=vox, origin_um=origin)
     assert cont.diameter_um == pytest.approx(2400.0, abs=2.0)
+
+
+def test_tap_blocks_equal_the_separate_passes():
+    """One read of the stack gives the levels, the normalised coarse blocks and the fit blocks of three passes."""
+    from tracking.detect import bin_factors, block_normalised, fluid_levels, level_block, tap_blocks
+    from tracking.refine import fit_grid
+
+    rng = np.random.default_rng(2)
+    img = (1000 + 800 * rng.random((10, 101, 94))).astype(np.uint16)   # sizes not multiples of the blocks
+    vox, R = (24.0, 12.0, 12.0), 300.0
+    inside = np.ones(img.shape[1:], bool)
+    inside[:, :9] = False
+    lv, coarse, means = tap_blocks(img, radius_um=R, voxel_um=vox, inside=inside)
+    want = fluid_levels(img, inside=inside, block=level_block(R, vox))
+    np.testing.assert_allclose(lv.dark, want.dark, rtol=1e-9)
+    np.testing.assert_allclose(lv.fluid, want.fluid, rtol=1e-9)
+    np.testing.assert_allclose(coarse, block_normalised(img, lv, bin_factors(R, vox)), atol=2e-6)
+    kw = dict(voxel_um=vox, origin_um=(0.0, 0.0, 0.0), noise=(4.0, 1.0), factors=(2, 4, 4))
+    g = fit_grid(img, slice_means=means, **kw)
+    np.testing.assert_allclose(g.image, fit_grid(img, **kw).image, rtol=1e-6)
