@@ -45,8 +45,12 @@ class TrackConfig:
         were 1.5-5x the cold tap's, growing with the cage motion; a second sweep
         brings them back to the cold level for ~40 % more warm time).
     lost_chi : float
-        A warm fit whose residual RMS exceeds ``lost_chi`` times the tap's median
-        is treated as lost (jumped or left): it is dropped and its region re-detected.
+        A warm fit whose residual RMS exceeds ``lost_chi`` times its reference (its
+        previous residual, at least the tap's median) is refitted with its
+        neighbours; still above it, it is treated as lost (jumped or left): dropped
+        and its region re-detected.  On block means of n voxels (``fit_bin``) the
+        lost test allows n times the excess (``rms^2 > ref^2 (1 + n (lost_chi^2 - 1))``):
+        their noise variance is n times smaller while a smooth model error stays.
     min_visible : float
         Smallest fraction of a bead (by the distance-transform peak, in R) that
         is seeded.
