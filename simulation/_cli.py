@@ -45,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step", type=float, default=None, help="redeposition step in R (default 0.02)")
     p.add_argument("--noise", type=float, default=None,
                    help="relative random perturbation of each move (default 0.01; 0: a deterministic tap map)")
+    p.add_argument("--roll", choices=("constant", "proportional"), default=None,
+                   help=("rolling speed: 'constant' (default: every moving sphere advances by the step, "
+                         "whatever its slope) or 'proportional' (by step * |v*|, in proportion to "
+                         "gravity's tangential component; the noise ball scaled alike)"))
     p.add_argument("--inhibit-jumps", action="store_true", help="apply the PRL's jump inhibition")
     p.add_argument("--max-sweeps", type=int, default=5000, help="sweep cap per tap (default 5000)")
     p.add_argument("--skin", type=float, default=None,
@@ -89,6 +93,8 @@ def _config_from_args(args, eps: float, seed: int):
         kw["noise"] = args.noise
     if args.skin is not None:
         kw["skin"] = args.skin
+    if args.roll is not None:
+        kw["roll"] = args.roll
     return SimConfig(**kw)
 
 

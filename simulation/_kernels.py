@@ -53,6 +53,12 @@ MOVE_TOL = 1e-13
 LIST_SKIN = 0.8
 #: Places per neighbour list (an overflow switches the lists off for the call: never seen).
 LIST_MAX = 64
+#: ``settle``'s ``roll``: a moving sphere advances by s (constant speed, the default) ...
+ROLL_CONSTANT = 0
+#: ... or by s |v*| (speed proportional to the tangential component of gravity).
+ROLL_PROPORTIONAL = 1
+#: SimConfig.roll names of the codes above.
+ROLL_CODES = {"constant": ROLL_CONSTANT, "proportional": ROLL_PROPORTIONAL}
 
 
 @njit(cache=True, inline="always")
@@ -627,7 +633,7 @@ def _gather_verlet(i, pos, L, nbr, cnt, rcut2, cand, gx, gy, gz, gr2, maxc):
 
 @njit(cache=True)
 def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
-           pre, dstar, wake_all=False, skin=0.0):
+           pre, dstar, wake_all=False, skin=0.0, roll=ROLL_CONSTANT):
     """Nonsequential steric redeposition until every sphere is supported.
 
     Parameters
@@ -641,12 +647,17 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
     nc : int
         Cell columns per side (cell side L / nc >= 2 + 5 step (1 + noise)).
     step : float
-        Step s (R): a mobile sphere moves by s v* per sweep (v* the constrained
-        steepest descent, |v*| <= 1), shortened to its first new contact.
+        Step s (R): a mobile sphere moves by s v*/|v*| per sweep (``roll`` =
+        ROLL_CONSTANT) or by s v* (ROLL_PROPORTIONAL), v* the constrained
+        steepest descent (|v*| <= 1, 1 in free fall), shortened to its first
+        new contact.
     noise : float
         Relative amplitude of the random perturbation of the move (0 =
-        deterministic); perturbed moves that violate a contact or go up fall
-        back to s v*.
+        deterministic): a vector uniform in the ball of radius noise * s
+        (ROLL_CONSTANT) or noise * s |v*| (ROLL_PROPORTIONAL: the whole move,
+        perturbation included, is the constant-speed move times |v*|);
+        perturbed moves that violate a contact or go up fall back to the
+        unperturbed move.
     seed, tap : int
         Counters of the random numbers.
     max_sweeps : int
@@ -675,6 +686,14 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
         against; same results, slower).  Verlet and cell candidates are the
         same spheres; only their order differs, which can matter only when
         one move overlaps two spheres at once.
+    roll : int
+        ROLL_CONSTANT (0, the default): every moving sphere advances by s
+        whatever its slope.  ROLL_PROPORTIONAL (1): by s |v*|, i.e. in
+        proportion to the tangential component of gravity (a sphere on a
+        slope of angle a from the horizontal moves s sin a; free fall is the
+        same in both).  In both, groove rolling snaps to the lowest point of
+        the groove circle once that point is within s (not s |v*|: this
+        cuts the exponential approach to the bottom that s v* alone gives).
 
     Candidates (skin = 0).  Each sphere's candidates are the spheres within
     ``rcut`` of it, in the order of the 27-cell scan of the cell list built at
@@ -845,10 +864,18 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
             if vn < V_TOL:
                 mobile[i] = 0
                 continue
-            # every moving sphere advances by s along v*/|v*| (constant speed)
-            ux = step * v[0] / vn
-            uy = step * v[1] / vn
-            uz = step * v[2] / vn
+            if roll == ROLL_CONSTANT:
+                # every moving sphere advances by s along v*/|v*| (constant speed)
+                sv = step
+                ux = step * v[0] / vn
+                uy = step * v[1] / vn
+                uz = step * v[2] / vn
+            else:
+                # by s v*: speed proportional to the tangential component of gravity
+                sv = step * vn
+                ux = step * v[0]
+                uy = step * v[1]
+                uz = step * v[2]
             if act[0] == 2:
                 # rolling in a groove: stop exactly at the lowest point of its circle
                 ga = act[1]
@@ -883,15 +910,16 @@ def settle(pos, img, L, nc, step, noise, seed, tap, max_sweeps, mobile, frozen,
                         uy = py
                         uz = pz
             if noise > 0.0:
-                # Mehta-Barker-like random move: s v*/|v*| plus a vector uniform in the ball of
-                # radius noise * s; refused (deterministic move kept) if it goes up or into a contact
+                # Mehta-Barker-like random move: the move plus a vector uniform in the ball of
+                # radius noise * s (constant) or noise * s |v*| (proportional); refused
+                # (deterministic move kept) if it goes up or into a contact
                 u1 = _uniform_tail(hsweep, 3 * i)
                 u2 = _uniform_tail(hsweep, 3 * i + 1)
                 u3 = _uniform_tail(hsweep, 3 * i + 2)
                 cth = 2.0 * u1 - 1.0
                 sth = np.sqrt(max(0.0, 1.0 - cth * cth))
                 ph = 2.0 * np.pi * u2
-                rr = noise * step * u3 ** (1.0 / 3.0)
+                rr = noise * sv * u3 ** (1.0 / 3.0)
                 px = ux + rr * sth * np.cos(ph)
                 py = uy + rr * sth * np.sin(ph)
                 pz = uz + rr * cth

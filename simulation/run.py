@@ -51,6 +51,12 @@ MODEL_CHOICES = {
                      "(free fall / rolling on one / in the groove of two contacts), cut at the first "
                      "new contact, re-projected onto its contacts; groove rolling stops exactly at "
                      "the lowest point of the groove circle"),
+    "roll": ("config.roll = 'constant' (default): every moving sphere advances by `step` along "
+             "v*/|v*|, as fast on a shallow slope as in free fall; 'proportional': by step * v* "
+             "(speed proportional to gravity's tangential component, |v*| = sin of the slope), the "
+             "noise ball radius scaled by |v*| too; free fall is the same in both; the groove snap "
+             "still happens when the lowest point is within `step`; runs without config.roll are "
+             "'constant'"),
     "stopping": "a sweep in which no sphere moves (all supported: floor or v* = 0), or max_sweeps",
     "noise": "move perturbed by a random vector uniform in a ball of radius noise*step "
              "(rejected if it goes up or into a contact); counter-based RNG (seed, tap, sweep, sphere)",

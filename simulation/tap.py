@@ -15,8 +15,14 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   two): constant speed, so a sphere rolls down a shallow slope as fast as it
   falls (moving by s v* instead gave about a third fewer jumps, mostly at the
   surface: N = 1024, 16 R floor, s = 0.02 R, 1000 taps, seeds 0-1: 113 and
-  170 vs 196 and 222).  The move is cut at the first new contact (analytic,
-  straight segment), then re-projected onto the contacts to remove the
+  170 vs 196 and 222).  ``roll = "proportional"`` (``--roll proportional``)
+  moves by s v* instead: speed proportional to gravity's tangential
+  component (s sin a on a slope a), the noise ball scaled by |v*| alike, free
+  fall unchanged, the snap of groove rolling to the groove circle's lowest
+  point still done once that point is within s; it is an option for model
+  studies, the default stays ``"constant"`` (see
+  ``docs/notes/simulator-fidelity.md``, session 6).  The move is cut at the
+  first new contact (analytic, straight segment), then re-projected onto the contacts to remove the
   second-order penetration of rolling.  A sphere with v* = 0 (floor, or the
   vertical inside the cone of its contact normals) is supported and skipped
   until a neighbour moves.  The tap ends when a sweep moves nobody, or at the
@@ -153,6 +159,7 @@ class SimConfig:
     box: float = 32.0
     step: float = 0.02
     noise: float = 0.01
+    roll: str = "constant"
     inhibit_jumps: bool = False
     inhibit_layer: float = 2.0
     inhibit_p_at_R: float = 1e-6
@@ -180,6 +187,9 @@ class SimConfig:
                                  "give e.g. --step 0.02")
         if not (0 <= self.noise <= 2):
             raise ParameterError(f"noise = {self.noise}: must be in [0, 2]; give e.g. --noise 0")
+        if not isinstance(self.roll, str) or self.roll not in K.ROLL_CODES:
+            raise ParameterError(f"roll = {self.roll!r}: the rolling rule must be one of "
+                                 f"{', '.join(map(repr, K.ROLL_CODES))}; give e.g. --roll constant")
         if not (math.isfinite(self.box) and self.box > 0):
             raise ParameterError(f"box = {self.box}: the box side must be a positive number of R")
         if self.box < MIN_BOX_R:
@@ -220,6 +230,7 @@ class SimConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         kw = {k: v for k, v in d.items() if k in names}
         kw.setdefault("skin", 0.0)  # runs written before Verlet lists used the cell list only
+        kw.setdefault("roll", "constant")  # runs written before the option moved at constant speed
         if "jump_thresholds_D" in kw:
             kw["jump_thresholds_D"] = tuple(kw["jump_thresholds_D"])
         return cls(**kw)
@@ -271,7 +282,7 @@ def initial_packing(cfg: SimConfig) -> tuple[State, dict]:
 
     The gas is a random sequential addition in [0, L)^2 x [1, 1 + H], H =
     N (4/3) pi / (L^2 gas_phi); it is then redeposited (no dilation) with the
-    run's step and noise, tap counter 0.
+    run's step, noise and rolling rule, tap counter 0.
 
     Returns
     -------
@@ -292,7 +303,7 @@ def initial_packing(cfg: SimConfig) -> tuple[State, dict]:
     dstar = np.full(cfg.n, np.inf)
     sweeps, capped, _, _ = K.settle(pos, img, L, cell_columns(cfg), cfg.step, cfg.noise,
                                     np.uint64(cfg.seed), 0, 10 ** 7, mobile, frozen, pos.copy(), dstar,
-                                    False, cfg.skin)
+                                    False, cfg.skin, K.ROLL_CODES[cfg.roll])
     return State(0, pos, img, np.zeros(0)), {"sweeps": int(sweeps), "capped": bool(capped)}
 
 
@@ -352,7 +363,7 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
     tap = state.tap + 1
     sweeps, capped, n_inh, n_undone = K.settle(
         state.pos, state.img, L, nc, cfg.step, cfg.noise, np.uint64(cfg.seed), tap,
-        cfg.max_sweeps, mobile, frozen, pre, dstar, False, cfg.skin)
+        cfg.max_sweeps, mobile, frozen, pre, dstar, False, cfg.skin, K.ROLL_CODES[cfg.roll])
     if capped:
         import warnings
 
@@ -424,7 +435,8 @@ def tap0_row(cfg: SimConfig, state: State) -> dict:
 
 
 def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float = 0.0, seed: int = 0,
-              max_sweeps: int = 10 ** 6, skin: float = 0.0) -> tuple[np.ndarray, np.ndarray, dict]:
+              max_sweeps: int = 10 ** 6, skin: float = 0.0,
+              roll: str = "constant") -> tuple[np.ndarray, np.ndarray, dict]:
     """Settle arbitrary non-overlapping spheres by the redeposition alone (no dilation).
 
     Parameters
@@ -433,7 +445,7 @@ def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float =
         Centres; x and y are wrapped into [0, box).
     box : float, R
         Box side.
-    step, noise, seed, max_sweeps
+    step, noise, seed, max_sweeps, skin, roll
         As in :class:`SimConfig`.
 
     Returns
@@ -445,7 +457,7 @@ def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float =
     info : dict
         ``sweeps``, ``capped``.
     """
-    cfg = SimConfig(n=len(pos), box=box, step=step, noise=noise, seed=seed, skin=skin)
+    cfg = SimConfig(n=len(pos), box=box, step=step, noise=noise, seed=seed, skin=skin, roll=roll)
     cfg.validate()
     p = np.array(pos, dtype=float, copy=True)
     if p.ndim != 2 or p.shape[1] != 3 or not np.isfinite(p).all():
@@ -458,5 +470,5 @@ def redeposit(pos: np.ndarray, box: float, *, step: float = 0.02, noise: float =
     n = len(p)
     sweeps, capped, _, _ = K.settle(p, img, float(box), cell_columns(cfg), step, noise, np.uint64(seed),
                                     0, max_sweeps, np.ones(n, np.uint8), np.zeros(n, np.uint8),
-                                    p.copy(), np.full(n, np.inf), False, skin)
+                                    p.copy(), np.full(n, np.inf), False, skin, K.ROLL_CODES[roll])
     return p, img, {"sweeps": int(sweeps), "capped": bool(capped)}
