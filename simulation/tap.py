@@ -342,9 +342,11 @@ def do_tap(cfg: SimConfig, state: State) -> TapResult:
         jumps_025_bulk (those whose pre-tap centre was in the bulk slab),
         sweeps, capped, min_gap_R, min_z_R (lowest centre above z = 1),
         unsupported (spheres left with v* != 0: inhibited spheres frozen in
-        mid-fall, and, in 0.2-0.5 % of taps without inhibition, one sphere at a
-        marginal 3-contact position whose every move was undone, see n_undone;
-        such a sphere moves < 0.014 D in the next tap),
+        mid-fall, and, without inhibition, one or two spheres at a marginal
+        3-contact position whose every move was undone, see n_undone: in 0.2-0.5 %
+        of the taps of the deterministic map (noise 0), in 5.0 % of those of the
+        noise-0.01 paper run (495 of 10^4 taps, at most 2 spheres); such a sphere
+        moves < 0.014 D in the next tap),
         n_inhibited, n_undone, h_surface_R, bulk_lo_R, bulk_hi_R, mean_dz_D.
         ``jumps``: the events above the lowest threshold.
     """
