@@ -8,25 +8,16 @@ import argparse
 def _track(args) -> int:
     from acquisition import open_sequence
 
-    from .config import TrackConfig
+    from .config import TrackConfig, preset_changes
     from .pipeline import track
 
     seq = open_sequence(args.seq, voxel_um=args.voxel_um, diameter_um=args.diameter_um, channel=args.channel,
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
-    preset = {}
-    if args.fast:
-        from .config import FAST
-
-        preset = {k: v for k, v in FAST.items() if k != "fit_bin"}
-    fit_bin = args.fit_bin or ("auto" if args.fast else (1, 1, 1))
-    if fit_bin == "auto":
-        from .refine import auto_fit_bin
-
-        fit_bin = auto_fit_bin(0.5 * (args.diameter_um or seq.diameter_um or 600.0), seq.voxel_um)
+    preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin,
+                            radius_um=0.5 * (args.diameter_um or seq.diameter_um or 600.0), voxel_um=seq.voxel_um)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
-                      warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um,
-                      fit_bin=fit_bin, **preset)
+                      warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um, **preset)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
     if args.plot and len(res.positions):
         from .plots import overlay_slices

@@ -13,13 +13,32 @@ from acquisition.errors import ParameterError
 class AccuracyWarning(UserWarning):
     """The tracker ran, but the scene limits its accuracy (coarse voxels, wide PSF, noise, saturation)."""
 
-__all__ = ["TrackConfig", "FAST"]
+__all__ = ["TrackConfig", "FAST", "preset_changes"]
 
 #: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
 #: (``"auto"``: :func:`tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
 #: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation: centre
 #: RMSE ~0.0002/0.0002/0.0003 D (defaults 0.0001) at ~1/9 of the tracking time.
 FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
+
+
+def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_um) -> dict:
+    """TrackConfig fields for the ``--fast`` / ``--fit-bin`` options of a sequence with this bead radius and grid.
+
+    ``fast`` takes :data:`FAST`; ``fit_bin`` (three ints or ``"auto"``: blocks of
+    at most R/6, :func:`tracking.refine.auto_fit_bin`) overrides its blocks;
+    neither gives ``{}`` (the defaults).
+    """
+    changes = dict(FAST) if fast else {}
+    if fit_bin is not None:
+        changes["fit_bin"] = fit_bin
+    if changes.get("fit_bin") == "auto":
+        from .refine import auto_fit_bin
+
+        changes["fit_bin"] = auto_fit_bin(radius_um, voxel_um)
+    if "fit_bin" in changes:
+        changes["fit_bin"] = tuple(int(b) for b in changes["fit_bin"])
+    return changes
 
 
 @dataclass(frozen=True)

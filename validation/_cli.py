@@ -41,17 +41,15 @@ def _validate(args) -> int:
     from .validate import markdown_table, validate
 
     preset = {}
-    fit_bin = args.fit_bin or (1, 1, 1)
-    if args.fast:
+    if args.fast or args.fit_bin:
         from acquisition import open_sequence
-        from tracking.config import FAST
-        from tracking.refine import auto_fit_bin
+        from tracking.config import preset_changes
 
         seq = open_sequence(args.seq)
-        preset = {k: v for k, v in FAST.items() if k != "fit_bin"}
-        fit_bin = args.fit_bin or auto_fit_bin(0.5 * (seq.diameter_um or 600.0), seq.voxel_um)
+        preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin, radius_um=0.5 * (seq.diameter_um or 600.0),
+                                voxel_um=seq.voxel_um)
     cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
-                      fit_bin=fit_bin, **preset)
+                      **preset)
     res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
     print(markdown_table(res.summary()))
     print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")

@@ -390,14 +390,14 @@ def tracker_config(setting: str, render_params):
     """The :class:`tracking.TrackConfig` of ``SETTINGS[setting]`` for a scene rendered with ``render_params``."""
     from tracking import TrackConfig
 
-    from tracking.refine import auto_fit_bin
+    from tracking.config import preset_changes
 
     changes = dict(SETTINGS[setting])
     if changes.get("psf_sigma_um") == "psf":
         sxy, sz = render_params.psf_sigmas_um
         changes["psf_sigma_um"] = (float(sz), float(sxy))
-    if changes.get("fit_bin") == "auto":
-        changes["fit_bin"] = auto_fit_bin(0.5 * render_params.diameter_um, render_params.voxel_um)
+    changes.update(preset_changes(fit_bin=changes.get("fit_bin"), radius_um=0.5 * render_params.diameter_um,
+                                  voxel_um=render_params.voxel_um))
     return TrackConfig(**changes)
 
 

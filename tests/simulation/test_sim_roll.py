@@ -92,23 +92,12 @@ def test_bad_roll_is_a_clear_error_before_work(bad):
         initial_packing(SimConfig(n=64, box=8.0, roll=bad))
 
 
-def test_run_json_records_roll_and_an_old_run_without_it_resumes_as_constant(tmp_path, monkeypatch):
+def test_run_json_records_roll_and_an_old_run_without_it_resumes_as_constant(tmp_path, interrupted_run):
     cfg = SimConfig(n=96, box=8.0, taps=4, eps=0.08, seed=4, checkpoint_every=2)
     simulate(cfg, tmp_path / "full", progress=False)
     assert json.loads((tmp_path / "full" / "run.json").read_text())["config"]["roll"] == "constant"
     # an old run: stopped at tap 2, run.json and checkpoint written before the option existed
-    import simulation.run as runmod
-    real = runmod.do_tap
-
-    def stop(cfg, state):
-        if state.tap == 2:
-            raise KeyboardInterrupt
-        return real(cfg, state)
-
-    monkeypatch.setattr(runmod, "do_tap", stop)
-    with pytest.raises(KeyboardInterrupt):
-        simulate(cfg, tmp_path / "old", progress=False)
-    monkeypatch.setattr(runmod, "do_tap", real)
+    interrupted_run(cfg, tmp_path / "old", 2)
     meta = json.loads((tmp_path / "old" / "run.json").read_text())
     meta["config"].pop("roll")
     (tmp_path / "old" / "run.json").write_text(json.dumps(meta))

@@ -67,19 +67,9 @@ def test_run_directory_contract(tmp_path):
     assert run.phi.loc[3, "mean_disp_D"] == pytest.approx(d, rel=1e-12)
 
 
-def test_resume_after_interrupt_equals_uninterrupted(tmp_path, monkeypatch):
+def test_resume_after_interrupt_equals_uninterrupted(tmp_path, interrupted_run):
     simulate(_cfg(), tmp_path / "full", progress=False)
-    real = runmod.do_tap
-
-    def flaky(cfg, state):
-        if state.tap == 3:
-            raise KeyboardInterrupt
-        return real(cfg, state)
-
-    monkeypatch.setattr(runmod, "do_tap", flaky)
-    with pytest.raises(KeyboardInterrupt):
-        simulate(_cfg(), tmp_path / "cut", progress=False)
-    monkeypatch.setattr(runmod, "do_tap", real)
+    interrupted_run(_cfg(), tmp_path / "cut", 3)
     assert load_run(tmp_path / "cut").phi["tap"].max() == 3
     simulate(None, tmp_path / "cut", resume=True, progress=False)
     a, b = load_run(tmp_path / "full"), load_run(tmp_path / "cut")
