@@ -78,6 +78,13 @@ class TrackConfig:
         below 1 D no neighbour of a bead can be a candidate for it, and jumps up
         to the range keep their identity (0.6 D lost the 0.6-0.86 D jumps of a
         realistic scene: they came out as a lost and a new bead).
+    jump_search_D : float
+        Trajectories broken by a jump longer than ``search_range_D`` (one ends
+        inside the volume, another starts inside it on the next tap, both away
+        from the faces and from the container wall) are joined up to this
+        distance, in D, closest pairs first
+        (:func:`tracking.link.stitch_jumps`; the simulator's jumps reach ~2 D,
+        2 % of them beyond 0.95 D).  At or below ``search_range_D``: off.
     memory : int
         Taps a bead may vanish (leaving and re-entering the volume) and keep its id.
     layer_D : float
@@ -140,6 +147,7 @@ class TrackConfig:
     lost_chi: float = 1.5
     min_visible: float = 0.35
     search_range_D: float = 0.95
+    jump_search_D: float = 2.0
     memory: int = 3
     layer_D: float = 1.0
     jump_ratio: float = 10.0
@@ -162,7 +170,7 @@ class TrackConfig:
                 raise ParameterError(f"{name}={v!r} must be a positive number")
 
         positive("diameter_um", allow_none=True)
-        for name in ("search_range_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
+        for name in ("search_range_D", "jump_search_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
             positive(name)
         for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers", "stride", "max_sweeps"):
             v = getattr(self, name)

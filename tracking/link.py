@@ -4,7 +4,12 @@ The whole field may shift between taps (the sample moves on the stage); that
 rigid shift is measured from the images (phase correlation, see
 :func:`register_shift`) and removed before linking, so trackpy's search range
 only has to cover bead motion: 0.95 D catches jumps of up to 0.95 D, and no other
-centre can lie within 1 D of a bead (hard spheres touch at 1 D).  Compaction drift differs
+centre can lie within 1 D of a bead (hard spheres touch at 1 D).  Longer jumps
+(the simulator makes them up to ~2 D: 2 % of its jumps exceed 0.95 D) end one
+trajectory and start another; :func:`stitch_jumps` joins such pairs, a track that
+ends inside the volume and one that starts inside it on the next tap(s), both
+away from the faces and the container wall, within ``jump_search_D``, closest
+pairs first.  Compaction drift differs
 between layers, so the drift is the *median* displacement per horizontal
 layer (robust to jumpers, unlike trackpy's mean ``compute_drift``):
 :func:`tracking.analysis.msd.layer_drift` and ``remove_layer_drift``; the jump
@@ -19,7 +24,7 @@ import warnings
 import numpy as np
 import pandas as pd
 
-__all__ = ["register_shift", "phase_spectrum", "link_taps"]
+__all__ = ["register_shift", "phase_spectrum", "link_taps", "stitch_jumps"]
 
 log = logging.getLogger(__name__)
 
@@ -132,8 +137,90 @@ def _layers(z_um, diameter_um, layer_D, z0=None):
     return np.floor((np.asarray(z_um) - z0) / (layer_D * diameter_um)).astype(np.int64)
 
 
+def stitch_jumps(frame, particle, pos_um, eligible, *, diameter_um: float, max_D: float, memory: int) -> np.ndarray:
+    """Join trajectories broken by a jump longer than the linking range.
+
+    A jump longer than trackpy's search range ends the bead's trajectory at
+    tap t and starts a new one at tap t+1.  Here a trajectory that ends before
+    the last frame is joined to one that starts 1 to ``memory + 1`` frames later
+    within ``max_D`` (centre distance), when both ends are ``eligible`` (the
+    caller's test that the bead could not have left the scene there: inside the
+    volume, away from the container wall).  Pairs are taken closest first, each
+    end and each start at most once.
+
+    Parameters
+    ----------
+    frame, particle : (n,) int arrays
+        Frame index and trajectory id of each row (trackpy's output).
+    pos_um : (n, 3) float array
+        Registered positions (z, y, x) in µm.
+    eligible : (n,) bool array or None
+        Rows that may end or start a joined pair; None: all.
+    diameter_um : float
+        Bead diameter D in µm.
+    max_D : float
+        Longest jump joined, in D.
+    memory : int
+        The linker's memory: the largest gap in frames is ``memory + 1``.
+    Returns
+    -------
+    (n,) int array
+        The trajectory ids with every joined start relabelled to its end's id.
+    """
+    from scipy.spatial import cKDTree
+
+    frame = np.asarray(frame, np.int64)
+    particle = np.asarray(particle, np.int64)
+    pos = np.asarray(pos_um, float)
+    if len(frame) == 0:
+        return particle.copy()
+    order = np.lexsort((frame, particle))
+    p_sorted = particle[order]
+    first = order[np.r_[True, p_sorted[1:] != p_sorted[:-1]]]
+    last = order[np.r_[p_sorted[1:] != p_sorted[:-1], True]]
+    fmin, fmax = frame.min(), frame.max()
+    inside = np.ones(len(frame), bool) if eligible is None else np.asarray(eligible, bool)
+    ends = last[(frame[last] < fmax) & inside[last]]
+    starts = first[(frame[first] > fmin) & inside[first]]
+    if len(ends) == 0 or len(starts) == 0:
+        return particle.copy()
+    reach = max_D * diameter_um
+    pairs = []  # (distance, end row, start row)
+    for f in np.unique(frame[starts]):
+        s_rows = starts[frame[starts] == f]
+        e_rows = ends[(frame[ends] < f) & (frame[ends] >= f - memory - 1)]
+        if len(e_rows) == 0:
+            continue
+        tree = cKDTree(pos[s_rows])
+        for e, hits in zip(e_rows, tree.query_ball_point(pos[e_rows], reach)):
+            for h in hits:
+                pairs.append((float(np.linalg.norm(pos[s_rows[h]] - pos[e])), int(e), int(s_rows[h])))
+    pairs.sort()
+    used_e, used_s, parent = set(), set(), {}
+    for _, e, s in pairs:
+        if e in used_e or s in used_s:
+            continue
+        used_e.add(e)
+        used_s.add(s)
+        parent[int(particle[s])] = int(particle[e])
+    if not parent:
+        return particle.copy()
+
+    def root(p):
+        while p in parent:
+            p = parent[p]
+        return p
+
+    mapping = {p: root(p) for p in parent}
+    out = particle.copy()
+    for p, r in mapping.items():
+        out[particle == p] = r
+    return out
+
+
 def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float = 0.95, memory: int = 3,
-              shifts: pd.DataFrame | None = None) -> pd.DataFrame:
+              shifts: pd.DataFrame | None = None, jump_search_D: float = 2.0,
+              container=None) -> pd.DataFrame:
     """Link the beads of all taps into trajectories (adds ``particle``).
 
     Parameters
@@ -149,6 +236,17 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
     shifts : DataFrame, optional
         ``tap, shift_z_um, shift_y_um, shift_x_um``: rigid stage shift of each
         tap relative to the previous one, removed before linking.
+    jump_search_D : float
+        Trajectories broken by a jump longer than ``search_range_D`` are joined
+        up to this distance, in D (:func:`stitch_jumps`); at or below
+        ``search_range_D`` nothing is joined.  Only ends where the bead cannot
+        have left the scene are joined: ``visible >= 0.9`` (where the column
+        exists: a bead leaving through a face and another entering are not a
+        jump) and, with a ``container``, a centre more than 0.1 D inside the
+        position where it would touch the wall (a rendered cylinder cut out of
+        a periodic packing loses and gains beads there).
+    container : tracking.detect.Container, optional
+        The container wall found in the images (image-frame µm).
 
     Returns
     -------
@@ -177,6 +275,20 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
                          t_column="frame", link_strategy="auto", adaptive_stop=0.05 * diameter_um,
                          adaptive_step=0.9)
     df["particle"] = linked["particle"].to_numpy().astype(np.int64)
+    if jump_search_D > search_range_D:
+        ok = np.ones(len(df), bool)
+        if "visible" in df.columns:
+            ok &= df["visible"].to_numpy(float) >= 0.9
+        if container is not None:
+            ay, ax = container.axis_yx_um
+            rho = np.hypot(df["y_um"].to_numpy(float) - ay, df["x_um"].to_numpy(float) - ax)
+            ok &= rho < 0.5 * container.diameter_um - 0.6 * diameter_um
+        before = df["particle"].nunique()
+        df["particle"] = stitch_jumps(df["frame"].to_numpy(), df["particle"].to_numpy(), reg, ok,
+                                      diameter_um=diameter_um, max_D=jump_search_D, memory=memory)
+        joined = before - df["particle"].nunique()
+        if joined:
+            log.info("joined %d trajectories broken by jumps longer than %.2f D", joined, search_range_D)
     dup = df.duplicated(["frame", "particle"]).sum()
     if dup:
         raise RuntimeError(f"linking produced {dup} duplicate (tap, particle) rows")

@@ -190,7 +190,8 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     beads = pd.concat([f for f in frames if len(f)], ignore_index=True) if any(len(f) for f in frames) else \
         pd.DataFrame(columns=["tap"] + BEAD_COLUMNS)
     shifts = pd.DataFrame([{k: s[k] for k in ("tap", "shift_z_um", "shift_y_um", "shift_x_um")} for s in stats])
-    positions = _positions(beads, seq, diameter, config, shifts)
+    wall = (stats[0].get("scene") or {}).get("container") if stats else None
+    positions = _positions(beads, seq, diameter, config, shifts, wall)
     jumps, reason = find_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
                                jump_min_D=config.jump_min_D, layer_D=config.layer_D,
                                cage_min_change=config.cage_min_change) if len(positions) else \
@@ -380,7 +381,10 @@ def _section_floor(seq, config):
     return None if z is None else float(z)
 
 
-def _positions(beads, seq, diameter, config, shifts):
+def _positions(beads, seq, diameter, config, shifts, wall=None):
+    from .detect import Container
+
+    container = Container(tuple(wall["axis_yx_um"]), wall["diameter_um"]) if wall else None
     cols = POSITION_COLUMNS
     if len(beads) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
@@ -390,12 +394,13 @@ def _positions(beads, seq, diameter, config, shifts):
         unsigned = beads.copy()
         unsigned["z_um"] = float(seq.origin_um[0]) + unsigned["h_um"].abs()
         linked = link_taps(unsigned, diameter_um=diameter, search_range_D=config.search_range_D,
-                           memory=config.memory, shifts=shifts)
+                           memory=config.memory, shifts=shifts, jump_search_D=config.jump_search_D,
+                           container=container)
         linked = resolve_track_signs(linked, 0.5 * diameter, float(seq.origin_um[0]),
                                      z_floor_um=_section_floor(seq, config))
     else:
         linked = link_taps(beads, diameter_um=diameter, search_range_D=config.search_range_D, memory=config.memory,
-                           shifts=shifts)
+                           shifts=shifts, jump_search_D=config.jump_search_D, container=container)
     oz, oy, ox = seq.origin_um
     dz, dy, dx = seq.voxel_um
     linked["x"] = (linked["x_um"] - ox) / dx

@@ -90,6 +90,20 @@ def test_track_finds_links_and_catalogues_the_jump(tmp_path, fast):
         assert (tmp_path / "out" / name).is_file()
 
 
+def test_a_jump_longer_than_the_link_range_is_catalogued_under_one_identity(tmp_path):
+    """Bead 5 drops from its corner into the free centre of the eight-bead cell: 1.15 D, beyond trackpy's 0.95 D."""
+    traj = _scene(seed=4, jump_tap=99)
+    move = np.array([650.0, 760.0, 760.0]) - traj[1][5]
+    for t in (2, 3):
+        traj[t][5] += move
+    seq = _write(tmp_path, traj, seed=4)
+    res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False)
+    assert res.positions.particle.nunique() == 8
+    j = res.jumps
+    assert len(j) == 1 and int(j.tap[0]) == 2 and bool(j.downward[0])
+    assert j.d_D[0] == pytest.approx(np.linalg.norm(move) / 600, abs=0.01) and j.d_D[0] > 1.1
+
+
 @pytest.mark.parametrize("fast", [False, True], ids=["default", "fast"])
 def test_track_resumes_finished_taps(tmp_path, fast):
     traj = _scene(seed=1, n_taps=3)
