@@ -14,6 +14,11 @@ and returns (lengths in D, taps as in ``phi.csv``):
 * ``traj``: the unwrapped centre (D) of the fig. 3 bead over taps
   0 .. ``trajectory_taps`` (the largest recorded jump in that range, bulk
   beads preferred) and its sphere, tap and displacement;
+* ``jump_regions``: the jumps (>= 0.25 D, dz < 0) by where they start
+  (:meth:`simulation.run.Run.jumps_by_region`: floor, near floor, bulk,
+  surface = the top 6 R, top layer = the top 2 R), in taps 1 .. ``early_taps``
+  and after, and ``falls``: how many of them drop by at least 0.25 D (read from
+  the jumps table each time, not cached);
 * ``msd_rw``, ``alpha_D``, ``phi_max``: the random-walk model of
   :mod:`simulation.randomwalk` fed with the run's Phi(t), alpha fitted to its
   mean displacement, seed = the run's seed.
@@ -66,6 +71,17 @@ def _key(cfg, run, bead) -> dict:
             "created_utc": run.meta.get("created_utc"), "phi_rows": int(len(run.phi))}
 
 
+def _jump_regions(run, T: int, early: int) -> dict:
+    """Jumps by starting region, early (taps 1..early) and late, and the falls >= 0.25 D among them."""
+    E = max(1, min(early, T))
+    bins = ((1, E), (E + 1, T)) if T > E else ((1, E),)
+    t = run.jumps_by_region(threshold_D=JUMP_D, bins=bins).set_index("taps")
+    regions = {str(k): {c: int(v) for c, v in row.items()} for k, row in t.iterrows() if k != "all"}
+    j = run.jumps
+    j = j[(j["tap"] >= 1) & (j["tap"] <= T) & (j["d_D"] >= JUMP_D) & (j["dz_D"] < 0)]
+    return {"jump_regions": regions, "falls": int((j["dz_D"] <= -JUMP_D).sum())}
+
+
 def analyse_run(cfg, path, cache_dir=None) -> dict:
     """Analyse one finished run (see the module docstring), using the cache when it is current.
 
@@ -102,7 +118,8 @@ def analyse_run(cfg, path, cache_dir=None) -> dict:
     cache = Path(cache_dir) / f"{path.name}.npz" if cache_dir is not None else None
     base = {"phi": phi["phi_bulk"].to_numpy(float), "mean_disp_D": phi["mean_disp_D"].to_numpy(float),
             "jumps_025": phi["jumps_025"].to_numpy(float), "seed": int(run.config.seed),
-            "inhibit": bool(run.config.inhibit_jumps), "bead": bead, "run": path.name}
+            "inhibit": bool(run.config.inhibit_jumps), "bead": bead, "run": path.name,
+            **_jump_regions(run, T, int(cfg.early_taps))}
     if cache is not None and cache.exists():
         try:
             with np.load(cache, allow_pickle=False) as z:

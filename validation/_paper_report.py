@@ -169,6 +169,16 @@ def summarise(cfg: PaperConfig, analyses: dict) -> dict:
         r["jumps_early"] = mean_se(J[:, 1:E + 1].sum(axis=1))
         r["jumps_early_fraction"] = mean_se([J[i, 1:E + 1].sum() / t if t > 0 else math.nan
                                              for i, t in enumerate(tot)])
+        if all("jump_regions" in a for a in runs):
+            reg = {}
+            for name in ("bulk", "surface", "top layer", "floor", "near floor"):
+                tot_r = [sum(b[name] for b in a["jump_regions"].values()) for a in runs]
+                early_r = [a["jump_regions"].get(f"1-{E}", {}).get(name, 0) for a in runs]
+                reg[name] = {"total": mean_se(tot_r),
+                             "early_fraction": mean_se([e / t if t > 0 else math.nan for e, t in zip(early_r, tot_r)])}
+            r["jump_regions"] = reg
+            r["falls"] = mean_se([a["falls"] for a in runs])
+            r["falls_fraction"] = mean_se([a["falls"] / t if t > 0 else math.nan for a, t in zip(runs, tot)])
         nl = np.array([a["n_large"] for a in runs], float)
         nd = np.array([a["n_large_down"] for a in runs], float)
         r["large_total"] = int(nl.sum())
@@ -750,6 +760,22 @@ def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings,
     L.append(_md_table(["mode", f"jumps in {T} taps", f"in taps 1-{res['early_taps']}", "fraction early",
                         "per seed"], jrows))
     L.append("\nA jump: net per-tap displacement >= 0.25 D with dz < 0 (the simulator's `jumps_025`).\n")
+    rrows = []
+    for m in MODES:
+        M = res["modes"].get(m, {})
+        if M.get("n") and "jump_regions" in M:
+            g = M["jump_regions"]
+            cell = lambda name: f"{_ms(g[name]['total'], 1)} ({_ms(g[name]['early_fraction'], 2)})"
+            fl = (g["floor"]["total"][0] + g["near floor"]["total"][0])
+            rrows.append((LABEL[m], cell("bulk"), cell("surface"), cell("top layer"), _f(fl, 1),
+                          f"{_ms(M['falls'], 1)} ({_ms(M['falls_fraction'], 2)})"))
+    if rrows:
+        L.append(f"Where they start (pre-tap centre against the previous tap's `phi.csv` row; in brackets the "
+                 f"fraction in taps 1-{res['early_taps']}), and how many fall by at least 0.25 D (in brackets: "
+                 f"their fraction of all jumps):\n")
+        L.append(_md_table(["mode", "bulk slab", "surface (top 6 R)", "of which top layer (2 R)",
+                            "floor and near floor", "falls >= 0.25 D"], rrows))
+        L.append("")
     L.append("## MSD and the random-walk model (fig. 5)\n")
     L.append("![msd](figures/msd.png)\n")
     mrows = []

@@ -173,6 +173,24 @@ def test_jump_counts_equal_phi_csv(quick):
     assert len(res["paper_table"]) >= 15
 
 
+def test_jump_regions_add_up_to_the_jump_count(quick):
+    out, _ = quick
+    res = json.loads((out / "results.json").read_text())
+    for mode in MODES:
+        M = res["summary"]["modes"][mode]
+        g = M["jump_regions"]
+        total = sum(g[name]["total"][0] for name in ("floor", "near floor", "bulk", "surface"))
+        assert total == pytest.approx(M["jumps_total"][0], abs=1e-9)  # every jump has one region
+        assert g["top layer"]["total"][0] <= g["surface"]["total"][0]
+        falls = []
+        for s in range(2):
+            j = pd.read_parquet(run_dir(out, mode, s) / "jumps.parquet")
+            j = j[(j["tap"] >= 1) & (j["tap"] <= 40) & (j["d_D"] >= 0.25) & (j["dz_D"] < 0)]
+            falls.append(int((j["dz_D"] <= -0.25).sum()))
+        assert M["falls"][0] == pytest.approx(np.mean(falls))
+    assert "| mode | bulk slab | surface (top 6 R) |" in (out / "report.md").read_text()
+
+
 def test_segment_rendered_and_tracked(quick):
     out, _ = quick
     seg = json.loads((out / "results.json").read_text())["segment"]
