@@ -133,8 +133,10 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
     (beads whose blurred image reaches bead k's fit region) at their input
     parameters, plus ``wall_dark`` (Y, X) when it is not empty.  ``free``
     marks the parameters that are fitted (the others keep their input values);
-    voxels closer to the bead's axis than ``inner_excl`` times its apparent
-    radius in their slice are left out (the lower-layer cue of sections).
+    voxels closer to the bead's or a neighbour's axis than ``inner_excl`` times
+    its apparent radius in their slice are left out (the lower-layer cue of
+    sections is not in the model: a bead's fit region reaches into the discs
+    of its neighbours).
     ``stride`` > 1 fits on every stride-th row and column only (the
     uncertainties are those of that subset).  Gauss-Newton stops after
     ``n_iter`` steps, or once a step's Newton decrement ``step' J'W J step``
@@ -233,8 +235,6 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
                         ra2 = p[3] * p[3] - dzv * dzv
                         if ra2 > 0.0 and dyv * dyv + dxv * dxv < inner_excl * inner_excl * ra2:
                             continue
-                    r = math.sqrt(r2)
-                    m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
                     pn = np.nan
                     inbox = bk0 <= kk < bk1 and bj0 <= jj < bj1 and bi0 <= ii < bi1
                     if inbox:
@@ -248,11 +248,29 @@ def _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_
                                 if (z - centres[j, 0]) ** 2 + (y - centres[j, 1]) ** 2 < hi * hi:
                                     row[nrow] = j
                                     nrow += 1
-                        pn = wall_dark[jj, ii] if has_wall else 0.0
-                        for q in range(nrow):
-                            pn += _ball_dark(z, y, x, row[q], centres, radii, sxy, sz, reach)
+                        excluded = False
+                        if inner_excl > 0.0:
+                            # a neighbour's inner disc holds its unmodelled cue as much as the bead's own does
+                            for q in range(nrow):
+                                j = row[q]
+                                dzj = z - centres[j, 0]
+                                raj2 = radii[j] * radii[j] - dzj * dzj
+                                if raj2 > 0.0 and ((y - centres[j, 1]) ** 2 + (x - centres[j, 2]) ** 2
+                                                   < inner_excl * inner_excl * raj2):
+                                    excluded = True
+                                    break
+                        if excluded:
+                            pn = -1.0
+                        else:
+                            pn = wall_dark[jj, ii] if has_wall else 0.0
+                            for q in range(nrow):
+                                pn += _ball_dark(z, y, x, row[q], centres, radii, sxy, sz, reach)
                         if inbox:
                             nbuf[kk - bk0, (jj - bj0) // st, (ii - bi0) // st] = pn
+                    if pn < 0.0:
+                        continue
+                    r = math.sqrt(r2)
+                    m, dm = ball_profile(r, p[3], _sigma_n(dzv, r, sxy, sz), _sigma_t2(dzv, r, sxy, sz))
                     fluid = 1.0 - m - pn
                     bz = p[5] + p[6] * tz + p[7] * ty + p[8] * tx
                     model = p[4] + bz * fluid

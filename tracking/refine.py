@@ -365,7 +365,8 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     free : sequence of 9 bool, optional
         Which of (z, y, x, R, a, b0, bz, by, bx) are fitted; overrides ``fit_radius``.
     inner_exclusion : float
-        Leave out the voxels inside this fraction of each bead's apparent radius.
+        Leave out the voxels inside this fraction of each bead's apparent radius, the bead's own and its
+        neighbours' (single sections: the lower-layer cue brightens those discs and is not in the model).
     stride : int
         Fit on every ``stride``-th row and column of the image only (about
         ``stride**2`` times fewer voxels; the errors and the reported

@@ -61,6 +61,10 @@ SECTION_COLUMNS = BEAD_COLUMNS + ["h_um", "r_apparent_um", "above", "cue", "sign
 _FREE = np.array([True, True, True, False, True, True, False, True, True])
 _CUE_THRESHOLD = 0.2   # normalised brightness of the disc's centre above which the bead is below the plane
 _INNER = 0.7
+#: a hole in the dark mask is a cue (filled) only if at least this solid (area / convex hull area): a round
+#: cue ~0.95-1; the gaps enclosed by three touching discs measured 0.62-0.71 (47 gaps of ~380 pixels in the
+#: 44 sections of the section preset's validation sequences)
+_CUE_SOLIDITY = 0.85
 #: a drift t-statistic counts this many log-likelihood units: drift only breaks ties
 _DRIFT_WEIGHT = 1e-6
 _MAX_PASSES = 100   # local-search passes of _best_signs (each flips only what gains; it stops when none does)
@@ -168,12 +172,19 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
     scene.psf_sigma_um = tuple(psf)
     # seeds: dark discs, their cue-brightened centres filled in -- only holes smaller than a bead's section
     # (the container's glass can ring the whole field, and filling every hole then made the field one disc)
+    # and only round ones: the gap enclosed by three touching discs (a concave triangle, solidity 0.6-0.7) is
+    # fluid, and filling it put a false bead there that pulled its neighbours by 5-8 um
     mask = norm < 0.5
     holes, n_holes = ndi.label(ndi.binary_fill_holes(mask) & ~mask)
     if n_holes:
+        from skimage.measure import regionprops
+
         area = np.bincount(holes.ravel(), minlength=n_holes + 1) * float(voxel_um[1] * voxel_um[2])
         small = area < 0.8 * math.pi * radius_um**2
         small[0] = False
+        for reg in regionprops(holes):
+            if small[reg.label] and reg.solidity < _CUE_SOLIDITY:
+                small[reg.label] = False
         mask = mask | small[holes]
     dark = mask
     filled = np.where(dark, 0.0, 1.0).astype(np.float32)

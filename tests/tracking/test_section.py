@@ -242,3 +242,48 @@ def test_section_floor_from_the_sidecar_decides_signs_without_the_cue(tmp_path):
     low = track(seq, tmp_path / "out_low", config=cfg.replace(z_floor_um=floor - 5000.0), progress=False)
     assert low.run["config"]["z_floor_um"] == pytest.approx(floor - 5000.0)
     assert _check(low.positions, traj, plane)[0] <= 0.5
+
+
+def _locate(centres, cue_level, seed=0, size=1800.0):
+    from tracking.section import locate_section
+
+    P = RenderParams.preset("section").replace(container_diameter_um=None, cue_level=cue_level, seed=seed)
+    plane = P.section_z_um
+    c = np.array(centres, float) + [plane, 0.0, 0.0]
+    win = Window(x_um=(0, size), y_um=(0, size), z_um=(0, 1200))
+    _, origin = win.grid(P.voxel_um)
+    img = np.asarray(render_image(c, np.full(len(c), R), P, win, tap=0, check=False), float).reshape(-1, int(round(size / 6)))
+    res = locate_section(img, voxel_um=(np.nan, *P.voxel_um[1:]), origin_um=(plane, origin[1], origin[2]), radius_um=R,
+                         config=TrackConfig(psf_sigma_um=(P.psf_sigma_z_um, P.psf_sigma_xy_um)))
+    return res.beads, c, plane
+
+
+def _errors(found, c):
+    from scipy.spatial import cKDTree
+
+    d, ii = cKDTree(c[:, 1:]).query(found[["y_um", "x_um"]].to_numpy())
+    return d, ii
+
+
+def test_the_gap_between_three_touching_discs_is_not_a_bead():
+    """Three equatorial beads whose discs touch enclose a concave gap; filled as if it were a cue it seeded a
+    false bead that pulled the three by 5-8 um."""
+    a = 601.0
+    tri = np.array([[0.0, 0.0], [a, 0.0], [a / 2, a * np.sqrt(3) / 2]]) + [600.0, 600.0]
+    centres = np.column_stack([[12.0, -20.0, 5.0], tri])
+    for seed in range(2):
+        found, c, _ = _locate(centres, 0.0, seed=seed)
+        d, ii = _errors(found, c)
+        assert len(found) == 3 and sorted(ii) == [0, 1, 2]
+        assert d.max() < 1.5      # um; sigma ~0.07 um
+
+
+def test_a_cap_beside_a_cue_bead_is_fitted_without_the_cue():
+    """A small cap above the plane 280 um from a bead below it (whose disc carries the bright cue): each fit
+    region reaches into the other's disc, and the cue, not in the model, pulled the cap by ~7 um."""
+    centres = [[-250.0, 900.0, 900.0], [282.0, 900.0, 1180.0]]
+    for seed in range(2):
+        found, c, _ = _locate(centres, 0.4, seed=seed)
+        d, ii = _errors(found, c)
+        assert len(found) == 2 and sorted(ii) == [0, 1]
+        assert d[ii == 0][0] < 1.0 and d[ii == 1][0] < 1.5    # um; sigmas ~0.18 and ~0.45 um
