@@ -162,6 +162,7 @@ def stitch_jumps(frame, particle, pos_um, eligible, *, diameter_um: float, max_D
         Longest jump joined, in D.
     memory : int
         The linker's memory: the largest gap in frames is ``memory + 1``.
+
     Returns
     -------
     (n,) int array
@@ -211,11 +212,8 @@ def stitch_jumps(frame, particle, pos_um, eligible, *, diameter_um: float, max_D
             p = parent[p]
         return p
 
-    mapping = {p: root(p) for p in parent}
-    out = particle.copy()
-    for p, r in mapping.items():
-        out[particle == p] = r
-    return out
+    ids, inverse = np.unique(particle, return_inverse=True)
+    return np.array([root(int(p)) for p in ids], np.int64)[inverse]
 
 
 def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float = 0.95, memory: int = 3,
