@@ -17,8 +17,9 @@ and returns (lengths in D, taps as in ``phi.csv``):
 * ``jump_regions``: the jumps (>= 0.25 D, dz < 0) by where they start
   (:meth:`simulation.run.Run.jumps_by_region`: floor, near floor, bulk,
   surface = the top 6 R, top layer = the top 2 R), in taps 1 .. ``early_taps``
-  and after, and ``falls``: how many of them drop by at least 0.25 D (read from
-  the jumps table each time, not cached);
+  and after, ``falls``: how many of them drop by at least 0.25 D, and
+  ``mostly_down``: how many move farther down than sideways (read from the
+  jumps table each time, not cached);
 * ``msd_rw``, ``alpha_D``, ``phi_max``: the random-walk model of
   :mod:`simulation.randomwalk` fed with the run's Phi(t), alpha fitted to its
   mean displacement, seed = the run's seed.
@@ -79,7 +80,9 @@ def _jump_regions(run, T: int, early: int) -> dict:
     regions = {str(k): {c: int(v) for c, v in row.items()} for k, row in t.iterrows() if k != "all"}
     j = run.jumps
     j = j[(j["tap"] >= 1) & (j["tap"] <= T) & (j["d_D"] >= JUMP_D) & (j["dz_D"] < 0)]
-    return {"jump_regions": regions, "falls": int((j["dz_D"] <= -JUMP_D).sum())}
+    horizontal = np.sqrt(np.maximum(j["d_D"].to_numpy(float) ** 2 - j["dz_D"].to_numpy(float) ** 2, 0.0))
+    return {"jump_regions": regions, "falls": int((j["dz_D"] <= -JUMP_D).sum()),
+            "mostly_down": int((-j["dz_D"].to_numpy(float) > horizontal).sum())}
 
 
 def analyse_run(cfg, path, cache_dir=None) -> dict:

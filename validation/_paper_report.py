@@ -179,6 +179,8 @@ def summarise(cfg: PaperConfig, analyses: dict) -> dict:
             r["jump_regions"] = reg
             r["falls"] = mean_se([a["falls"] for a in runs])
             r["falls_fraction"] = mean_se([a["falls"] / t if t > 0 else math.nan for a, t in zip(runs, tot)])
+            r["mostly_down_fraction"] = mean_se([a["mostly_down"] / t if t > 0 else math.nan
+                                                 for a, t in zip(runs, tot)])
         nl = np.array([a["n_large"] for a in runs], float)
         nd = np.array([a["n_large_down"] for a in runs], float)
         r["large_total"] = int(nl.sum())
@@ -455,6 +457,13 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
                      f"{_f(ldf, 3)} of the {J['large_total']} per-tap displacements > 0.25 D have dz < 0",
                      "agrees" if math.isfinite(ldf) and ldf >= 0.9 else "disagrees" if math.isfinite(ldf)
                      else "cannot tell"))
+        if "mostly_down_fraction" in J:
+            md, ff = J["mostly_down_fraction"], J["falls_fraction"]
+            rows.append(("... as the fall of a bead into a hole below it", "text",
+                         f"{_ms(md, 2)} of the jumps move farther down than sideways; {_ms(ff, 2)} drop by "
+                         f">= 0.25 D (the rest move more sideways than down)",
+                         "agrees" if math.isfinite(md[0]) and md[0] > 0.5 else "disagrees: mostly rolls"
+                         if math.isfinite(md[0]) else "cannot tell"))
     sf = hist.get("sim_fit")
     if sf and sf["n"] >= 20:
         rows.append(("x-displacement histogram deviates from its Gaussian fit in the tails", "fig. 2",

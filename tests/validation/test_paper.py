@@ -182,13 +182,19 @@ def test_jump_regions_add_up_to_the_jump_count(quick):
         total = sum(g[name]["total"][0] for name in ("floor", "near floor", "bulk", "surface"))
         assert total == pytest.approx(M["jumps_total"][0], abs=1e-9)  # every jump has one region
         assert g["top layer"]["total"][0] <= g["surface"]["total"][0]
-        falls = []
+        falls, down = [], []
         for s in range(2):
             j = pd.read_parquet(run_dir(out, mode, s) / "jumps.parquet")
             j = j[(j["tap"] >= 1) & (j["tap"] <= 40) & (j["d_D"] >= 0.25) & (j["dz_D"] < 0)]
             falls.append(int((j["dz_D"] <= -0.25).sum()))
+            down.append(float((-j["dz_D"] > np.sqrt(np.maximum(j["d_D"] ** 2 - j["dz_D"] ** 2, 0))).mean())
+                        if len(j) else np.nan)
         assert M["falls"][0] == pytest.approx(np.mean(falls))
-    assert "| mode | bulk slab | surface (top 6 R) |" in (out / "report.md").read_text()
+        if np.all(np.isfinite(down)):
+            assert M["mostly_down_fraction"][0] == pytest.approx(np.mean(down))
+    report = (out / "report.md").read_text()
+    assert "| mode | bulk slab | surface (top 6 R) |" in report
+    assert "| ... as the fall of a bead into a hole below it |" in report
 
 
 def test_segment_rendered_and_tracked(quick):
