@@ -378,8 +378,28 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         lap("suspicious_refit")
     ok = plausible & ~misfit & (moved < 0.5 * radius_um)
     n_lost = int((~ok).sum())
+    gone = np.vstack([res.centres[~ok], c0[~ok]])   # where the lost beads were fitted and where they had been
     res = _subset(res, ok)
     n_slices = n_slices[ok]
+    if n_lost and len(res.centres):
+        # the kept beads beside a lost one were fitted against its ball (a jumper's old place holds fluid): refit
+        # them without it (three beads beside a lowsnr jump otherwise stayed 4-10 um off, chi 2.6-3.7, once the
+        # fast preset's fits ran settling sweeps)
+        gone = gone[np.all(np.isfinite(gone), axis=1)]
+        near = np.zeros(len(res.centres), bool)
+        if len(gone):
+            from scipy.spatial import cKDTree
+
+            near[np.unique(np.concatenate(cKDTree(res.centres).query_ball_point(gone, 2.2 * radius_um)))
+                 .astype(np.int64)] = True
+        if near.any():
+            res4 = refine_stack(fimg, res.centres, res.radii, n_sweeps=2, active=near, levels=res.levels, **kw)
+            _keep_frozen_stats(res4, res, near)
+            n_refit += int(near.sum())
+            keep = _plausible(res4, radius_um, lo, hi)
+            n_lost += int((~keep).sum())
+            res, n_slices = _subset(res4, keep), n_slices[keep]
+        lap("lost_refit")
     # unexplained dark matter: dark in the image, not dark in the model of the kept beads
     seeds, owner, regions, seen = _unexplained_seeds(
         img, lv, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
