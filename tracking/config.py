@@ -17,12 +17,13 @@ __all__ = ["TrackConfig", "FAST", "preset_changes"]
 
 #: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
 #: (``"auto"``: :func:`tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
-#: sweeps on a cold tap, one on a warm tap, then settling sweeps for the beads that still moved by more than one
-#: standard error.  On the 22-tap ``realistic`` validation (psf given): centre RMSE 0.00015/0.00015/0.00014 D
-#: (defaults 0.00011/0.00010/0.00013) in 12.3 s of tracking; without the settling sweeps (session 5's preset)
-#: 0.00020/0.00020/0.00029 D in 9.8 s, and the z sigmas of its top quartile were 3x too small (unconverged
-#: neighbours), now 0.99-1.03 of the errors.
-FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 1.0}
+#: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation (psf given):
+#: centre RMSE 0.00020/0.00020/0.00029 D (defaults 0.00011/0.00010/0.00013) in 9.8 s of tracking.  Settling sweeps
+#: (``settle_sigma`` 1) give 0.00015/0.00015/0.00014 D and calibrated z sigmas (0.99-1.03 of the errors per sigma
+#: quartile, against up to 3x too small) in 12.3 s, but cost the bench's warm taps 6-43 % (0.09 -> 0.13 s on the
+#: realistic window; with the PSF given 0.15 s, 4.9x trackpy's speed, under the 5x promised), so the preset leaves
+#: them off.
+FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
 
 
 def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_um) -> dict:

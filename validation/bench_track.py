@@ -66,7 +66,7 @@ SETTINGS = {
     "cold": {"warm_start": False},
     "stride 2": {"stride": 2},
     # fits on block means of ~R/6 per axis ("auto": 2 x 4 x 4 voxels on the 24 x 12 x 12 um scenes), two cold
-    # sweeps, one warm sweep, settling sweeps for what still moves: ~30x fewer voxel evaluations per sweep
+    # sweeps, one warm sweep, no settling sweeps: ~30x fewer voxel evaluations per sweep
     "fast": dict(_FAST),
     "fast, psf given": {**_FAST, "psf_sigma_um": "psf"},
     "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # session 4's fast setting

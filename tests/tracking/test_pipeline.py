@@ -58,8 +58,8 @@ def _matched_errors(positions, traj):
     return np.concatenate(errs)
 
 
-# the bench's fast setting: fits on 2 x 4 x 4 block means, two cold sweeps, one warm sweep, settling sweeps
-FAST = dict(fit_bin=(2, 4, 4), n_sweeps=2, warm_sweeps=1, settle_sigma=1.0)
+# the bench's fast setting: fits on 2 x 4 x 4 block means, two cold sweeps, one warm sweep, no settling
+FAST = dict(fit_bin=(2, 4, 4), n_sweeps=2, warm_sweeps=1, settle_sigma=0.0)
 
 
 @pytest.mark.parametrize("fast", [False, True], ids=["default", "fast"])
@@ -200,5 +200,5 @@ def test_track_cli_fast_preset_records_its_settings(tmp_path, capsys):
     cfg = json.loads((tmp_path / "out" / "run.json").read_text())["config"]
     # fit_bin 'auto': blocks of at most R/6 = 50 um on 24 x 12 x 12 um voxels
     assert cfg["fit_bin"] == [2, 4, 4] and cfg["warm_sweeps"] == 1 and cfg["n_sweeps"] == 2
-    assert cfg["settle_sigma"] == 1.0
+    assert cfg["settle_sigma"] == 0.0
     assert "16 positions of 8 beads" in capsys.readouterr().out
