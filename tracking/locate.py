@@ -386,12 +386,9 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         # them without it (three beads beside a lowsnr jump otherwise stayed 4-10 um off, chi 2.6-3.7, once the
         # fast preset's fits ran settling sweeps)
         gone = gone[np.all(np.isfinite(gone), axis=1)]
-        near = np.zeros(len(res.centres), bool)
-        if len(gone):
-            from scipy.spatial import cKDTree
-
-            near[np.unique(np.concatenate(cKDTree(res.centres).query_ball_point(gone, 2.2 * radius_um)))
-                 .astype(np.int64)] = True
+        n_kept = len(res.centres)
+        near = _around(np.vstack([res.centres, gone]), np.arange(n_kept + len(gone)) >= n_kept,
+                       2.2 * radius_um)[:n_kept]
         if near.any():
             res4 = refine_stack(fimg, res.centres, res.radii, n_sweeps=2, active=near, levels=res.levels, **kw)
             _keep_frozen_stats(res4, res, near)
