@@ -3,12 +3,12 @@
 The main entry point is :func:`open_sequence`, which returns a lazy
 :class:`TapSequence` for a folder of per-tap TIFF files, one multi-dimensional
 TIFF (ImageJ hyperstack, OME-TIFF) or a zarr / OME-Zarr store;
-:func:`write_sequence` writes the same formats, and :mod:`acquisition.taplog`
+:func:`write_sequence` writes the same formats, and :mod:`tapjump.acquisition.taplog`
 reads the accelerometer trace that gives each tap's intensity Gamma.
 """
 
 from . import taplog
-from .errors import ParameterError, SequenceError, TapjumpError
+from tapjump.errors import ParameterError, SequenceError, TapjumpError
 from .io import open_sequence
 from .metadata import Container, SequenceMeta, read_sidecar
 from .sequence import SequenceGapWarning, TapSequence

@@ -33,7 +33,7 @@ def convert(src, dst, *, format: str | None = None, overwrite: bool = False, pro
     src, dst : path-like
         Input sequence and output path.
     format : str, optional
-        One of :data:`acquisition.FORMATS`; guessed from ``dst`` if omitted.
+        One of :data:`tapjump.acquisition.FORMATS`; guessed from ``dst`` if omitted.
     overwrite : bool
         Replace an existing ``dst``.
     progress : bool
@@ -49,7 +49,7 @@ def convert(src, dst, *, format: str | None = None, overwrite: bool = False, pro
     seq = open_sequence(src, **open_kwargs)
     fmt = format or guess_format(dst)
     if fmt not in FORMATS:
-        from .errors import SequenceError
+        from tapjump.errors import SequenceError
 
         raise SequenceError(dst, f"unknown output format {fmt!r}", f"use one of {sorted(FORMATS)}")
     images = iter(seq)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import _tiff, _zarr
-from .errors import SequenceError
+from tapjump.errors import SequenceError
 from .metadata import SIDECAR_NAME, SequenceMeta, read_sidecar
 from .sequence import TapSequence, report_gaps
 

@@ -29,7 +29,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .errors import SequenceError
+from tapjump.errors import SequenceError
 
 __all__ = ["SequenceMeta", "Container", "read_sidecar", "write_sidecar", "SIDECAR_NAME"]
 
@@ -109,7 +109,7 @@ class SequenceMeta:
         Actual over nominal focal step (already folded into ``voxel_um``).
     z_direction : str
         Storage direction of the file, ``"up"`` or ``"down"``; images returned
-        by :class:`~acquisition.TapSequence` are always z-up.
+        by :class:`~tapjump.acquisition.TapSequence` are always z-up.
     channel : int or None
         Channel read from a multi-channel file.
     gamma : tuple of float or None
@@ -258,6 +258,6 @@ def read_sidecar(path: str | os.PathLike) -> dict:
 
 def write_sidecar(path: str | os.PathLike, data: dict) -> None:
     """Write a sidecar JSON atomically (temporary file, then rename)."""
-    from ._atomic import atomic_write_text
+    from tapjump.files import atomic_write_text
 
     atomic_write_text(Path(path), json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SequenceError
+from tapjump.errors import SequenceError
 from .metadata import SequenceMeta
 
 __all__ = ["TapSequence", "SequenceGapWarning"]
@@ -40,7 +40,7 @@ class _Source:
 class TapSequence:
     """A tap sequence: one image per tap, loaded lazily one at a time.
 
-    Do not construct directly; use :func:`acquisition.open_sequence`.
+    Do not construct directly; use :func:`tapjump.acquisition.open_sequence`.
 
     Attributes
     ----------

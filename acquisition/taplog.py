@@ -48,7 +48,7 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 
-from .errors import ParameterError, SequenceError
+from tapjump.errors import ParameterError, SequenceError
 
 __all__ = ["TapDetection", "TapLog", "read_taplog", "find_taps", "align_taps", "G", "G_N"]
 

@@ -1,4 +1,4 @@
-"""Write tap sequences in the formats :func:`acquisition.open_sequence` reads.
+"""Write tap sequences in the formats :func:`tapjump.acquisition.open_sequence` reads.
 
 All writers stream (one tap in memory at a time) and are atomic: the output
 is built under a temporary name beside its destination and renamed at the
@@ -15,8 +15,8 @@ from typing import Iterable
 
 import numpy as np
 
-from ._atomic import atomic_path
-from .errors import SequenceError
+from tapjump.files import atomic_path
+from tapjump.errors import SequenceError
 from .metadata import SIDECAR_NAME, Container, write_sidecar
 
 __all__ = ["write_sequence", "FORMATS"]

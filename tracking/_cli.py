@@ -6,7 +6,7 @@ import argparse
 
 
 def _track(args) -> int:
-    from acquisition import open_sequence
+    from tapjump.acquisition import open_sequence
 
     from .config import TrackConfig, preset_changes
     from .pipeline import track
@@ -66,7 +66,7 @@ def _floats(n):
 
 
 def register(sub) -> None:
-    from acquisition._cli import add_sequence_options
+    from tapjump.acquisition._cli import add_sequence_options
 
     p = sub.add_parser("track", help="track beads in a tap sequence: positions and jump catalogue",
                        description="Find every bead in every tap (dark circles -> height from apparent radius -> "
@@ -83,7 +83,7 @@ def register(sub) -> None:
                    help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
                         "default 1)")
     p.add_argument("--fast", action="store_true",
-                   help="the fast preset (tracking.config.FAST): fits on block means of ~R/6 (--fit-bin auto), "
+                   help="the fast preset (tapjump.tracking.config.FAST): fits on block means of ~R/6 (--fit-bin auto), "
                         "2 cold sweeps, 1 warm sweep, no settling; ~9x faster, errors ~2x the default's")
     p.add_argument("--fit-bin", type=_ints(3, auto=True), metavar="BZ,BY,BX",
                    help="refine on block means of BZ x BY x BX voxels, or 'auto' (blocks of ~R/6: 2,4,4 for 600 "

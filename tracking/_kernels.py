@@ -1,6 +1,6 @@
 """Numba kernels of the tracker: the blurred-sphere image model and its least-squares fit.
 
-Plain-array signatures only; :mod:`tracking.refine` validates input and owns the types.
+Plain-array signatures only; :mod:`tapjump.tracking.refine` validates input and owns the types.
 
 Image model (physical micrometres, image frame)::
 

@@ -7,7 +7,7 @@ import json
 import math
 from dataclasses import dataclass
 
-from acquisition.errors import ParameterError
+from tapjump.errors import ParameterError
 
 
 class AccuracyWarning(UserWarning):
@@ -16,7 +16,7 @@ class AccuracyWarning(UserWarning):
 __all__ = ["TrackConfig", "FAST", "preset_changes"]
 
 #: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
-#: (``"auto"``: :func:`tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
+#: (``"auto"``: :func:`tapjump.tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
 #: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation (psf given):
 #: centre RMSE 0.00020/0.00020/0.00029 D (defaults 0.00011/0.00010/0.00013) in 9.8 s of tracking.  Settling sweeps
 #: (``settle_sigma`` 1) give 0.00015/0.00015/0.00014 D and calibrated z sigmas (0.99-1.03 of the errors per sigma
@@ -30,7 +30,7 @@ def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_
     """TrackConfig fields for the ``--fast`` / ``--fit-bin`` options of a sequence with this bead radius and grid.
 
     ``fast`` takes :data:`FAST`; ``fit_bin`` (three ints or ``"auto"``: blocks of
-    at most R/6, :func:`tracking.refine.auto_fit_bin`) overrides its blocks;
+    at most R/6, :func:`tapjump.tracking.refine.auto_fit_bin`) overrides its blocks;
     neither gives ``{}`` (the defaults).
     """
     changes = dict(FAST) if fast else {}
@@ -47,7 +47,7 @@ def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_
 
 @dataclass(frozen=True)
 class TrackConfig:
-    """Parameters of :func:`tracking.track` (lengths in micrometres unless the name says D).
+    """Parameters of :func:`tapjump.tracking.track` (lengths in micrometres unless the name says D).
 
     Attributes
     ----------
@@ -87,7 +87,7 @@ class TrackConfig:
         inside the volume, another starts inside it on the next tap, both away
         from the faces and from the container wall) are joined up to this
         distance, in D, closest pairs first
-        (:func:`tracking.link.stitch_jumps`; the simulator's jumps reach ~2 D,
+        (:func:`tapjump.tracking.link.stitch_jumps`; the simulator's jumps reach ~2 D,
         2 % of them beyond 0.95 D).  At or below ``search_range_D``: off.
     memory : int
         Taps a bead may vanish (leaving and re-entering the volume) and keep its id.
@@ -129,7 +129,7 @@ class TrackConfig:
         and the PSF fit sample every ``stride * max(fit_bin[1:])``-th row and column.
     fit_bin : (int, int, int)
         The 3D refinement fits block means of ``fit_bin`` voxels (z, y, x)
-        instead of single voxels (:func:`tracking.refine.fit_grid`): every photon
+        instead of single voxels (:func:`tapjump.tracking.refine.fit_grid`): every photon
         counts, at ``prod(fit_bin)`` times fewer model evaluations.  (2, 4, 4) on
         the ``realistic`` scene (24 x 12 x 12 µm voxels, 600 µm beads): centre
         errors 1.2x those of (1, 1, 1) at 1/29 of the fit time, against 3.5x for

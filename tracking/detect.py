@@ -6,7 +6,7 @@ tap) a voxel's normalised value ``f`` is about 1 in the fluid and 0 inside a
 bead.  Seeds are the maxima of the Euclidean distance transform (in
 micrometres) of the dark mask ``f < 1/2``; a watershed from those maxima gives
 each bead its own voxels, and the dark area of each slice gives the bead's
-apparent radius r(z) (stage 2, :mod:`tracking.height`).
+apparent radius r(z) (stage 2, :mod:`tapjump.tracking.height`).
 """
 
 from __future__ import annotations
@@ -99,7 +99,7 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
 def tap_blocks(image, *, radius_um: float, voxel_um, inside=None):
     """A tap's fluid levels, its normalised block means (:func:`bin_factors`) and its raw level-block means.
 
-    One read of the stack gives both block sizes (:func:`~tracking._kernels.slice_block_means`)
+    One read of the stack gives both block sizes (:func:`~tapjump.tracking._kernels.slice_block_means`)
     where the coarse blocks are single-slice squares; otherwise the separate passes.
 
     Returns

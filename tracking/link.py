@@ -12,8 +12,8 @@ away from the faces and the container wall, within ``jump_search_D``, closest
 pairs first.  Compaction drift differs
 between layers, so the drift is the *median* displacement per horizontal
 layer (robust to jumpers, unlike trackpy's mean ``compute_drift``):
-:func:`tracking.analysis.msd.layer_drift` and ``remove_layer_drift``; the jump
-stage compares each step with its layer's median step (:mod:`tracking.jumps`).
+:func:`tapjump.analysis.msd.layer_drift` and ``remove_layer_drift``; the jump
+stage compares each step with its layer's median step (:mod:`tapjump.tracking.jumps`).
 """
 
 from __future__ import annotations
@@ -243,7 +243,7 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
         jump) and, with a ``container``, a centre more than 0.1 D inside the
         position where it would touch the wall (a rendered cylinder cut out of
         a periodic packing loses and gains beads there).
-    container : tracking.detect.Container, optional
+    container : tapjump.tracking.detect.Container, optional
         The container wall found in the images (image-frame µm).
 
     Returns

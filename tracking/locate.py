@@ -1,6 +1,6 @@
 """Locate every bead of one tap: cold (detect + height + refine) or warm (from the previous tap).
 
-:func:`locate_stack` is the per-tap unit of work of :func:`tracking.track`.
+:func:`locate_stack` is the per-tap unit of work of :func:`tapjump.tracking.track`.
 A *cold* tap runs stage 1 (normalise, container, seeds), stage 2 (height from
 r(z)) and stage 3 (3D refinement).  A *warm* tap starts from the previous
 tap's beads, refines them, drops those the image no longer supports (a jump,
@@ -101,7 +101,7 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     on a shrinking 3 x 3 design in log space); each evaluation refits centres,
     radii and levels, iterated to convergence (``tol=0``: an early stop would
     add noise to the costs the design compares).  ``stride`` is passed to
-    :func:`~tracking.refine.refine_stack`.
+    :func:`~tapjump.tracking.refine.refine_stack`.
     """
     c, r = np.asarray(centres, float), np.asarray(radii, float)
     dz, dy, dx = voxel_um
@@ -183,11 +183,11 @@ MAX_SATURATED = 1e-3         # fraction of voxels at the top of the range
 
 
 def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=None) -> list[str]:
-    """Warn (:class:`~tracking.config.AccuracyWarning`) where the scene limits the centre accuracy.
+    """Warn (:class:`~tapjump.tracking.config.AccuracyWarning`) where the scene limits the centre accuracy.
 
     Checks the bead size in voxels, the PSF width, the beads' own reported
     uncertainties and saturated voxels (many voxels sharing the top value,
-    in a noisy image: ``noise`` = (v0, v1) of :func:`tracking.refine.image_noise`;
+    in a noisy image: ``noise`` = (v0, v1) of :func:`tapjump.tracking.refine.image_noise`;
     a noiseless model image is flat at its top by construction); each warning
     says what it costs and what to change.  Returns the messages.
     """
@@ -242,13 +242,13 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     scene : SceneInfo, optional
         Container, floor and PSF found on an earlier tap.
     levels : Levels, optional
-        This stack's fluid levels (:func:`~tracking.detect.fluid_levels` inside
+        This stack's fluid levels (:func:`~tapjump.tracking.detect.fluid_levels` inside
         the scene's container) where the caller has them.
     coarse : ndarray, optional
         ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``
         where the caller has it (the pipeline registers taps on it).
     slice_means : ndarray, optional
-        Per-slice means of the level blocks (:func:`~tracking.detect.tap_blocks`),
+        Per-slice means of the level blocks (:func:`~tapjump.tracking.detect.tap_blocks`),
         from which the fit grid is made when its lateral blocks are the same size.
 
     Returns
@@ -267,7 +267,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
 
     img = np.asarray(image)
     if img.ndim != 3:
-        raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tracking.section")
+        raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tapjump.tracking.section")
     lo, hi = _grid(img.shape, origin_um, voxel_um)
     cold = prev is None or not config.warm_start or len(prev) == 0
     if scene is None:
@@ -536,10 +536,10 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
                        min_fraction, ghosts=(), coarse=None):
     """Seeds in dark regions the model of the kept beads does not explain.
 
-    ``img`` is the raw stack and ``levels`` its :class:`~tracking.detect.Levels`;
+    ``img`` is the raw stack and ``levels`` its :class:`~tapjump.tracking.detect.Levels`;
     the normalised image is formed on block means and inside the regions' boxes only.
 
-    The search runs on block means (:func:`~tracking.detect.bin_factors`, ~8
+    The search runs on block means (:func:`~tapjump.tracking.detect.bin_factors`, ~8
     voxels per radius); each connected unexplained region is then seeded at full
     resolution on its own bounding box (plus a bead's margin), so a warm tap
     with a few jumps never pays for a distance transform of the whole stack.

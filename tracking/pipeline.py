@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from acquisition._atomic import atomic_path, atomic_write_text
-from acquisition.errors import ParameterError, SequenceError
+from tapjump.files import atomic_path, atomic_write_text
+from tapjump.errors import ParameterError, SequenceError
 
 from .config import TrackConfig
 from .jumps import JUMP_COLUMNS, find_jumps
@@ -125,7 +125,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     Parameters
     ----------
     seq : TapSequence or path-like
-        The sequence (opened with :func:`acquisition.open_sequence` if a path).
+        The sequence (opened with :func:`tapjump.acquisition.open_sequence` if a path).
     out : path-like, optional
         Output folder: ``positions.parquet``, ``jumps.parquet``, ``run.json``
         (and CSV copies with ``csv=True``); finished taps are kept in
@@ -140,7 +140,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     csv : bool
         Also write CSV copies of the tables.
     **open_kwargs
-        Passed to :func:`acquisition.open_sequence` when ``seq`` is a path.
+        Passed to :func:`tapjump.acquisition.open_sequence` when ``seq`` is a path.
 
     Returns
     -------
@@ -148,7 +148,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     """
     import tempfile
 
-    from acquisition import open_sequence
+    from tapjump.acquisition import open_sequence
 
     config = config or TrackConfig()
     if not hasattr(seq, "taps"):
@@ -294,7 +294,7 @@ class _BlockRunner:
 
     def _coarse(self, img):
         """This tap's fluid levels inside the container, its normalised block means (~8 voxels per radius) and
-        its raw level-block means (:func:`~tracking.detect.tap_blocks`: one read of the stack).
+        its raw level-block means (:func:`~tapjump.tracking.detect.tap_blocks`: one read of the stack).
 
         Phase correlation on these blocks (9x fewer voxels on a 12 um grid for
         D = 600 um) places a stage shift within a fraction of a block; shifts

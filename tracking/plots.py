@@ -36,7 +36,7 @@ def overlay_slices(image, beads, *, voxel_um, origin_um, path, n_slices: int = 6
     import matplotlib.pyplot as plt
     from matplotlib.patches import Circle
 
-    from acquisition._atomic import atomic_path
+    from tapjump.files import atomic_path
 
     img = np.asarray(image)
     section = img.ndim == 2

@@ -78,7 +78,7 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_mean
         Block size (z, y, x) in voxels; clipped to the image's extent.
     slice_means : ndarray (Z, Y // fy, X // fy), optional
         Per-slice means of whole fy x fy pixel blocks (fy = factors[1] =
-        factors[2]) where the caller has them (:func:`tracking.detect.tap_blocks`):
+        factors[2]) where the caller has them (:func:`tapjump.tracking.detect.tap_blocks`):
         the blocks are then their means over ``factors[0]`` slices.
 
     Returns

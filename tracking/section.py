@@ -2,7 +2,7 @@
 
 A bead whose centre lies at height h from the section plane shows a dark disc
 of apparent radius ``r = sqrt(R^2 - h^2)``.  Each disc is fitted with the same
-blurred-sphere model as a stack (:mod:`tracking.refine`), evaluated on the
+blurred-sphere model as a stack (:mod:`tapjump.tracking.refine`), evaluated on the
 plane only, with R fixed at the nominal radius, so the fit gives (y, x, |h|).
 
 The sign of h (above or below the plane) is left open by the radius.  The rules

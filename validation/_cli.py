@@ -7,11 +7,11 @@ import importlib
 
 #: ``tapjump bench NAME`` -> module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 BENCHMARKS = {
-    "io": "acquisition.bench",
-    "sim": "simulation.bench",
-    "render": "simulation.render_bench",
-    "track": "validation.bench_track",
-    "stress": "validation.stress",
+    "io": "tapjump.validation.bench.io",
+    "sim": "tapjump.validation.bench.sim",
+    "render": "tapjump.validation.bench.render",
+    "track": "tapjump.validation.bench.track",
+    "stress": "tapjump.validation.bench.stress",
 }
 
 
@@ -36,14 +36,14 @@ def _demo(args) -> int:
 
 
 def _validate(args) -> int:
-    from tracking import TrackConfig
+    from tapjump.tracking import TrackConfig
 
     from .validate import markdown_table, validate
 
     preset = {}
     if args.fast or args.fit_bin:
-        from acquisition import open_sequence
-        from tracking.config import preset_changes
+        from tapjump.acquisition import open_sequence
+        from tapjump.tracking.config import preset_changes
 
         seq = open_sequence(args.seq)
         preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin, radius_um=0.5 * (seq.diameter_um or 600.0),
@@ -57,13 +57,13 @@ def _validate(args) -> int:
 
 
 def _ints(n):
-    from tracking._cli import _ints as parse
+    from tapjump.tracking._cli import _ints as parse
 
     return parse(n)
 
 
 def _pair(text: str):
-    from acquisition.errors import ParameterError
+    from tapjump.errors import ParameterError
 
     try:
         a, b = (float(v) for v in text.split(","))
@@ -90,7 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     v.add_argument("--stride", type=int, default=1, metavar="S",
                    help="refine on every S-th row and column (~S^2 faster refinement; default 1)")
     v.add_argument("--fast", action="store_true",
-                   help="track with the fast preset (tracking.config.FAST; as tapjump track --fast)")
+                   help="track with the fast preset (tapjump.tracking.config.FAST; as tapjump track --fast)")
     v.add_argument("--fit-bin", type=_ints(3), metavar="BZ,BY,BX",
                    help="refine on block means of BZ x BY x BX voxels (e.g. 2,4,4; default 1,1,1)")
     v.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
@@ -115,7 +115,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _bench_all(args) -> int:
-    from ._bench_report import BenchReportConfig, run_all
+    from tapjump.validation.bench.report import BenchReportConfig, run_all
 
     run_all(BenchReportConfig(out=args.report_out, repeats=args.report_repeats, minimal=args.report_minimal))
     return 0

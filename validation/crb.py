@@ -2,7 +2,7 @@
 
 The renderer's expected image of one bead, in photo-electrons per voxel, is
 ``lambda(theta) = photons (M(theta) + background)`` with ``M`` the blurred
-shading of :mod:`simulation.render` (illumination, attenuation, bleaching,
+shading of :mod:`tapjump.simulation.render` (illumination, attenuation, bleaching,
 lateral modulation, PSF).  The detector adds Poisson shot noise, Gaussian read
 noise of ``read_noise_e`` electrons and, for integer outputs, rounding to
 ADU (a uniform error of ``1 / (12 gain^2)`` electrons^2).  The Fisher
@@ -27,14 +27,14 @@ import math
 
 import numpy as np
 
-from acquisition.errors import ParameterError
+from tapjump.errors import ParameterError
 
 __all__ = ["crb_centre", "fisher_information"]
 
 
 def _scene(params, centre_um, radius_um, neighbours_um, quadrature):
     """Render parameters without noise or container, the window, the bead and its neighbours."""
-    from simulation.render import Window
+    from tapjump.simulation.render import Window
 
     if params.section_z_um is not None:
         raise ParameterError("crb_centre works on stacks; the section preset has section_z_um set "
@@ -65,7 +65,7 @@ def fisher_information(params, *, centre_um=None, radius_um=None, neighbours_um=
 
     Parameters
     ----------
-    params : simulation.render.RenderParams
+    params : tapjump.simulation.render.RenderParams
         Image model and detector (stacks only).
     centre_um : sequence of 3 float, optional
         Bead centre (z, y, x), micrometres; default a generic sub-voxel
@@ -91,7 +91,7 @@ def fisher_information(params, *, centre_um=None, radius_um=None, neighbours_um=
         Information, per um^2 for the geometric parameters (contrast is
         relative, offset in electrons); zeros when ``params.noise`` is False.
     """
-    from simulation.render import render_image
+    from tapjump.simulation.render import render_image
 
     p, win, c, R, nb = _scene(params, centre_um, radius_um, neighbours_um, quadrature)
     vox = np.asarray(params.voxel_um, float)
@@ -133,7 +133,7 @@ def crb_centre(params, *, centre_um=None, radius_um=None, neighbours_um=None, nu
 
     Parameters
     ----------
-    params : simulation.render.RenderParams
+    params : tapjump.simulation.render.RenderParams
         Image model and detector of the images (e.g. a sequence's
         ``render.json``, or ``RenderParams.preset("realistic")``).
     centre_um, radius_um, neighbours_um, nuisance, step_voxels, quadrature
@@ -148,7 +148,7 @@ def crb_centre(params, *, centre_um=None, radius_um=None, neighbours_um=None, nu
 
     Examples
     --------
-    >>> from simulation.render import RenderParams
+    >>> from tapjump.simulation.render import RenderParams
     >>> crb_centre(RenderParams.preset("realistic"))            # doctest: +SKIP
     array([0.05..., 0.03..., 0.03...])
     """

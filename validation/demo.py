@@ -2,13 +2,13 @@
 
 Four stages, each the project's own public API:
 
-1. :func:`simulation.simulate` taps a small packing (default 256 beads on a
+1. :func:`tapjump.simulation.simulate` taps a small packing (default 256 beads on a
    16 R x 16 R floor, 30 taps at eps = 0.05: early taps of a loose packing
    hold jumps);
-2. :func:`simulation.render.render_sequence` images the taps around a jump
+2. :func:`tapjump.simulation.render.render_sequence` images the taps around a jump
    with the ``realistic`` preset inside a 5 D container placed over it;
-3. :func:`validation.validate.validate` tracks the images
-   (:func:`tracking.track`: dark circles, heights from apparent radii, 3D
+3. :func:`tapjump.validation.validate.validate` tracks the images
+   (:func:`tapjump.tracking.track`: dark circles, heights from apparent radii, 3D
    refinement, linking, the jump catalogue) and scores the result against
    the exact truth;
 4. it prints the short results table and where the outputs are.
@@ -107,9 +107,9 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
     (ValidationResult, dict)
         The scored tracking and the stage times in seconds.
     """
-    from acquisition._atomic import atomic_write_text
-    from simulation import SimConfig, simulate
-    from simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
+    from tapjump.files import atomic_write_text
+    from tapjump.simulation import SimConfig, simulate
+    from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
 
     from .validate import validate
 

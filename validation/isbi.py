@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from acquisition.errors import ParameterError
+from tapjump.errors import ParameterError
 
 __all__ = ["IsbiScores", "isbi_scores", "track_distance"]
 

@@ -7,9 +7,9 @@ matched to other truth beads (cut by the border) are neither hits nor false
 positives.  Jumps follow DESIGN.md: a truth jump is a net displacement of at
 least 0.25 D between consecutive images; truth displacements between 0.15 D
 and 0.25 D are ambiguous and count neither as missed nor as false.
-Whole trajectories are scored with the ISBI measures (:mod:`validation.isbi`,
+Whole trajectories are scored with the ISBI measures (:mod:`tapjump.validation.isbi`,
 same gate) and, given the image model, localisation against the Cramer-Rao
-bound of an isolated bead (:mod:`validation.crb`).
+bound of an isolated bead (:mod:`tapjump.validation.crb`).
 """
 
 from __future__ import annotations
@@ -101,10 +101,10 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
         The jump catalogue; scored if given.
     jump_D, ambiguous_D : float
         Truth jump threshold and start of the ambiguous band, D.
-    render_params : simulation.render.RenderParams, optional
+    render_params : tapjump.simulation.render.RenderParams, optional
         The image model of the sequence (its ``render.json``); adds the
         Cramer-Rao bound of an isolated bead's centre ``crb_{z,y,x}_um`` (see
-        :func:`validation.crb.crb_centre`) and ``rmse_over_crb_{z,y,x}``.
+        :func:`tapjump.validation.crb.crb_centre`) and ``rmse_over_crb_{z,y,x}``.
 
     Notes
     -----
@@ -113,7 +113,7 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     (D); calib per axis and sigma quartile; ks_pixel_lock per axis (p);
     isbi_alpha, isbi_beta, isbi_jaccard (points), isbi_jaccard_tracks,
     isbi_tracks_truth/found/spurious (whole trajectories, gate 0.5 R, see
-    :mod:`validation.isbi`); crb and rmse_over_crb with ``render_params``;
+    :mod:`tapjump.validation.isbi`); crb and rmse_over_crb with ``render_params``;
     jump scores with ``jumps``.  Single sections (``h_um`` in the positions,
     ``above`` in the truth) are matched on (x, y) and add section_n_band,
     section_abs_h_rmse_D, section_h_rmse_D and section_sign_right for the

@@ -1,9 +1,9 @@
 """Track a rendered sequence and score it against its ground truth (``tapjump validate``).
 
-A rendered sequence (``tapjump render``, :func:`simulation.render.render_sequence`)
+A rendered sequence (``tapjump render``, :func:`tapjump.simulation.render.render_sequence`)
 holds the images, ``truth.parquet`` (the exact centres) and ``render.json``
 (the image model).  :func:`validate` runs the tracker on it, scores the
-positions and the jump catalogue with :func:`validation.score.score` (recall,
+positions and the jump catalogue with :func:`tapjump.validation.score.score` (recall,
 precision, centre error, displacement error, uncertainty calibration, pixel
 locking, ISBI measures, the Cramer-Rao bound, jump recall and precision) and
 writes, beside the tracker's own outputs:
@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from acquisition._atomic import atomic_path, atomic_write_text
-from acquisition.errors import SequenceError
+from tapjump.files import atomic_path, atomic_write_text
+from tapjump.errors import SequenceError
 
 __all__ = ["validate", "ValidationResult", "SUMMARY", "summary_table"]
 
@@ -68,7 +68,7 @@ SUMMARY = [
 class ValidationResult:
     """What :func:`validate` produced."""
 
-    score: object              # validation.score.Score
+    score: object              # tapjump.validation.score.Score
     positions: pd.DataFrame
     jumps: pd.DataFrame
     out: Path
@@ -80,7 +80,7 @@ class ValidationResult:
 
 
 def summary_table(score) -> pd.DataFrame:
-    """The :data:`SUMMARY` rows of a :class:`validation.score.Score` (missing metrics left out)."""
+    """The :data:`SUMMARY` rows of a :class:`tapjump.validation.score.Score` (missing metrics left out)."""
     t = score.table.set_index("metric")["value"]
     calib = [t[k] for k in t.index if k.startswith("calib_x_q") and np.isfinite(t[k])]
     if calib:
@@ -100,7 +100,7 @@ def markdown_table(df: pd.DataFrame) -> str:
 
 
 def _read_truth(seqdir: Path):
-    from simulation.render import RenderParams
+    from tapjump.simulation.render import RenderParams
 
     truth_path = seqdir / "truth.parquet"
     if not truth_path.is_file():
@@ -128,7 +128,7 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
         Output folder (default ``<seqdir>-validate`` beside it); the tracker's
         outputs and the score files go there.  Finished taps are reused when
         the same command is run again.
-    config : tracking.TrackConfig, optional
+    config : tapjump.tracking.TrackConfig, optional
         Tracker settings (default: all defaults, PSF fitted on the first tap).
     progress : bool
         Progress bar over taps.
@@ -139,8 +139,8 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     """
     import time
 
-    from acquisition import open_sequence
-    from tracking import TrackConfig, track
+    from tapjump.acquisition import open_sequence
+    from tapjump.tracking import TrackConfig, track
 
     from .score import score
 
@@ -168,7 +168,7 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     diameter = seq.diameter_um or 600.0
     plot_validation(sc, res.positions, truth, diameter_um=diameter, path=out / "validation.png")
     if len(res.positions):
-        from tracking.plots import overlay_slices
+        from tapjump.tracking.plots import overlay_slices
 
         tap = int(res.jumps["tap"].iloc[0]) if len(res.jumps) else int(res.positions["tap"].min())
         overlay_slices(seq[seq.index_of(tap)], res.positions[res.positions["tap"] == tap], voxel_um=seq.voxel_um,
@@ -192,7 +192,7 @@ def plot_validation(sc, positions, truth, *, diameter_um: float, path) -> Path:
 
     Parameters
     ----------
-    sc : validation.score.Score
+    sc : tapjump.validation.score.Score
     positions, truth : DataFrame
         Tracker output and ``truth.parquet`` rows.
     diameter_um : float

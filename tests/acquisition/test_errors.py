@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import tifffile
 
-import acquisition as aq
+import tapjump.acquisition as aq
 
 
 def _ij(path, data, axes, spacing=1.0, res=1.0):

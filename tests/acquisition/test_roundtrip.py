@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import tifffile
 
-import acquisition as aq
-from acquisition.convert import convert
+import tapjump.acquisition as aq
+from tapjump.acquisition.convert import convert
 
 FORMATS = ["tiff-folder", "zarr", "imagej", "ome-tiff"]
 SUFFIX = {"tiff-folder": "seq", "zarr": "seq.zarr", "imagej": "seq.tif", "ome-tiff": "seq.ome.tif"}

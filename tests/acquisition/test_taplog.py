@@ -1,4 +1,4 @@
-"""Tests of acquisition.taplog on synthetic accelerometer traces with known taps.
+"""Tests of tapjump.acquisition.taplog on synthetic accelerometer traces with known taps.
 
 Tolerances.  Each tap's gamma_max is the vertex of a parabola fitted to the top
 of the pulse; with white noise of standard deviation sigma the fit's standard
@@ -19,8 +19,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from acquisition.errors import ParameterError, SequenceError
-from acquisition.taplog import G, G_N, TapDetection, align_taps, find_taps, read_taplog
+from tapjump.errors import ParameterError, SequenceError
+from tapjump.acquisition.taplog import G, G_N, TapDetection, align_taps, find_taps, read_taplog
 
 FS = 10_000.0  # sampling rate, Hz
 TAU = 5e-3  # pulse duration, s

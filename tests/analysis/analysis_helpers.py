@@ -41,11 +41,11 @@ def lattice(kind="fcc", n=6, spacing_um=D):
 def relabel_to_truth(found: pd.DataFrame, truth: pd.DataFrame, gate_um: float):
     """Tracker rows relabelled with the truth particle they match, and the matching truth rows.
 
-    Per tap, optimal one-to-one matching within ``gate_um`` (:func:`validation.score.match_tap`);
+    Per tap, optimal one-to-one matching within ``gate_um`` (:func:`tapjump.validation.score.match_tap`);
     each tracker particle takes the truth particle it matches most often, and only the (tap,
     particle) rows where that match holds are kept, in both tables.
     """
-    from validation.score import match_tap
+    from tapjump.validation.score import match_tap
 
     pairs = []
     for t, f in found.groupby("tap"):

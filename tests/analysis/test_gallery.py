@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from analysis_helpers import D, table
 
-import acquisition as aq
-from tracking.analysis import gallery as gal
-from tracking.analysis.jumpstats import find_jumps
-from tracking.refine import model_image
+import tapjump.acquisition as aq
+from tapjump.analysis import gallery as gal
+from tapjump.analysis.jumpstats import find_jumps
+from tapjump.tracking.refine import model_image
 
 VOX = (24.0, 24.0, 24.0)
 SHAPE = (40, 80, 80)

@@ -10,10 +10,10 @@ import pandas as pd
 import pytest
 from analysis_helpers import D, random_walk, table
 
-from acquisition.errors import ParameterError, SequenceError
-from tracking.analysis import AnalysisConfig, analyze, layer_data, load_experiment
-from tracking.analysis import plots as plots_mod
-from validation.cli import main
+from tapjump.errors import ParameterError, SequenceError
+from tapjump.analysis import AnalysisConfig, analyze, layer_data, load_experiment
+from tapjump.analysis import plots as plots_mod
+from tapjump.cli import main
 
 
 def test_real_one_tap_stack_is_analysed_and_says_what_needs_more_taps(peri_stack, tmp_path, capsys):
@@ -53,8 +53,8 @@ def test_real_one_tap_stack_is_analysed_and_says_what_needs_more_taps(peri_stack
 
 
 def test_simulation_run_directory_is_read_in_micrometres(tmp_path):
-    from simulation.run import load_run, simulate
-    from simulation.tap import SimConfig
+    from tapjump.simulation.simulator.run import load_run, simulate
+    from tapjump.simulation.simulator.tap import SimConfig
 
     run = simulate(SimConfig(n=64, box=8.0, taps=3, eps=0.08, seed=1, checkpoint_every=100), tmp_path / "run",
                    progress=False)
@@ -127,7 +127,7 @@ def test_a_failure_leaves_no_partial_output(tmp_path, monkeypatch):
 
 
 def test_view_layers_are_built_without_a_window(tmp_path):
-    import acquisition as aq
+    import tapjump.acquisition as aq
 
     xyz = random_walk(n=6, taps=3, sigma_um=2.0, box_um=1000.0)
     pos = table(xyz, taps=[10, 11, 12]).iloc[1:]          # particle 0 is missing at tap 10
@@ -167,13 +167,13 @@ def test_view_without_napari_says_how_to_install_it(tmp_path, monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", no_napari)
     with pytest.raises(ParameterError, match=r"needs napari.*pip install -e '\.\[view\]'"):
-        from tracking.analysis.view import view
+        from tapjump.analysis.view import view
         view(tmp_path)
     assert main(["view", str(tmp_path)]) == 2
 
 
 def test_gamma_from_the_sequence_metadata_drives_the_rate_and_voronoi_can_skip_taps(tmp_path):
-    import acquisition as aq
+    import tapjump.acquisition as aq
 
     taps = list(range(6))
     imgs = [np.zeros((4, 8, 8), np.float32) for _ in taps]

@@ -8,9 +8,12 @@ import pytest
 import trackpy as tp
 from analysis_helpers import D, lattice, random_walk, table
 
-from acquisition.errors import ParameterError
-from tracking.analysis import jumpstats, msd, vanhove, voronoi
-from tracking.analysis.io import trajectories
+from tapjump.errors import ParameterError
+from tapjump.analysis import jumpstats
+from tapjump.analysis import msd
+from tapjump.analysis import vanhove
+from tapjump.analysis import voronoi
+from tapjump.analysis.io import trajectories
 
 
 def test_msd_of_a_random_walk_is_3_sigma2_t_within_sampling_error():

@@ -17,8 +17,11 @@ import pytest
 import trackpy as tp
 from analysis_helpers import relabel_to_truth
 
-from tracking.analysis import AnalysisConfig, analyze, load_experiment
-from tracking.analysis import jumpstats, msd, vanhove, voronoi
+from tapjump.analysis import AnalysisConfig, analyze, load_experiment
+from tapjump.analysis import jumpstats
+from tapjump.analysis import msd
+from tapjump.analysis import vanhove
+from tapjump.analysis import voronoi
 
 D = 600.0
 VOX = (48.0, 24.0, 24.0)
@@ -29,12 +32,12 @@ pytestmark = pytest.mark.slow
 
 @pytest.fixture(scope="module")
 def tracked(tmp_path_factory):
-    from simulation.render import RenderParams, render_sequence
-    from simulation.run import simulate
-    from simulation.tap import SimConfig
+    from tapjump.simulation.render import RenderParams, render_sequence
+    from tapjump.simulation.simulator.run import simulate
+    from tapjump.simulation.simulator.tap import SimConfig
 
-    from acquisition import open_sequence
-    from tracking import TrackConfig, track
+    from tapjump.acquisition import open_sequence
+    from tapjump.tracking import TrackConfig, track
 
     root = tmp_path_factory.mktemp("analysis_e2e")
     # the scene is pinned to the deterministic tap map (noise 0, the default until session 4): this seed's
@@ -104,7 +107,7 @@ def test_jump_counts_match_truth_within_sampling_error(pair):
     jb, _ = jumpstats.find_jumps(truth, diameter_um=D)
     assert len(jb) >= 3                              # the test has jumps to count
     assert abs(len(ja) - len(jb)) <= np.sqrt(len(jb))
-    # the tracker's own catalogue against the true jumps it is scored on (validation.score: at least half
+    # the tracker's own catalogue against the true jumps it is scored on (tapjump.validation.score: at least half
     # of the bead inside the imaged volume); the 0.63 D jump at tap 7 exceeds the linking range (0.6 D)
     # and is the one missed here
     t = tru.positions
@@ -181,9 +184,9 @@ def test_trackpy_reads_the_written_trajectories(tracked):
 
 
 def test_cli_analyze_on_the_truth_with_gamma_from_a_taplog(tracked, tmp_path, capsys):
-    from acquisition.taplog import G_N
+    from tapjump.acquisition.taplog import G_N
 
-    from validation.cli import main
+    from tapjump.cli import main
 
     # an accelerometer trace: 8 half-sine taps, the 3rd and 6th under lift-off (Gamma 0.7)
     fs, period, tau = 5000.0, 0.2, 5e-3

@@ -11,10 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage as ndi
 
-from tracking.detect import (Container, Levels, block_mean, block_normalised, distance_transform, find_container,
+from tapjump.tracking.detect import (Container, Levels, block_mean, block_normalised, distance_transform, find_container,
                              find_floor, fluid_levels, normalise, seed_beads)
-from tracking.height import fit_height, stack_heights
-from tracking.refine import effective_sigmas, model_image
+from tapjump.tracking.height import fit_height, stack_heights
+from tapjump.tracking.refine import effective_sigmas, model_image
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -126,7 +126,7 @@ def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(pre
     """A realistic or low-SNR render (PSF 12 um laterally, shot + read noise, beads against the wall): the
     sub-pixel wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone was ~6 um
     wide, and at low SNR 2.3 px out, which the fit's old 2-pixel acceptance refused)."""
-    from simulation.render import RenderParams, Window, render_image
+    from tapjump.simulation.render import RenderParams, Window, render_image
 
     params = RenderParams.preset(preset, container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
                                  seed=2)
@@ -146,9 +146,9 @@ def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(pre
 def test_wall_refinement_corrects_a_first_circle_three_pixels_out():
     """At low SNR the pixel-edge circle sat 2.3 px outside a 3000 um wall (3054 um); the sub-pixel fit
     found 3000.5 um but its old 2-pixel acceptance kept the first circle."""
-    from tracking.detect import _refine_wall
+    from tapjump.tracking.detect import _refine_wall
 
-    from simulation.render import RenderParams, Window, render_image
+    from tapjump.simulation.render import RenderParams, Window, render_image
 
     params = RenderParams.preset("lowsnr", container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
                                  seed=3)
@@ -163,8 +163,8 @@ def test_wall_refinement_corrects_a_first_circle_three_pixels_out():
 
 def test_tap_blocks_equal_the_separate_passes():
     """One read of the stack gives the levels, the normalised coarse blocks and the fit blocks of three passes."""
-    from tracking.detect import bin_factors, block_normalised, fluid_levels, level_block, tap_blocks
-    from tracking.refine import fit_grid
+    from tapjump.tracking.detect import bin_factors, block_normalised, fluid_levels, level_block, tap_blocks
+    from tapjump.tracking.refine import fit_grid
 
     rng = np.random.default_rng(2)
     img = (1000 + 800 * rng.random((10, 101, 94))).astype(np.uint16)   # sizes not multiples of the blocks

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from tracking.jumps import find_jumps
+from tapjump.tracking.jumps import find_jumps
 
 D = 600.0
 

@@ -8,8 +8,8 @@ import pytest
 
 import pandas as pd
 
-from tracking.link import link_taps, register_shift, stitch_jumps
-from tracking.refine import model_image
+from tapjump.tracking.link import link_taps, register_shift, stitch_jumps
+from tapjump.tracking.refine import model_image
 
 
 def _beads(shape, vox, centres):
@@ -26,7 +26,7 @@ def test_register_shift_recovers_a_known_stage_shift(shift_um):
     got = register_shift(a, b, vox, max_shift_um=300.0)
     assert np.all(np.abs(got - np.array(shift_um)) < 0.15 * np.array(vox)), got
     # the pipeline keeps the previous tap's spectrum: the same shift from it
-    from tracking.link import phase_spectrum
+    from tapjump.tracking.link import phase_spectrum
 
     kept = register_shift(None, b, vox, max_shift_um=300.0, spectra=(phase_spectrum(a), None))
     np.testing.assert_array_equal(kept, got)
@@ -96,7 +96,7 @@ def test_beads_leaving_and_entering_through_faces_or_at_the_wall_are_not_joined(
     assert linked[linked["truth"] == mover]["particle"].nunique() == 2
     # nor a bead that vanishes where it touches the container wall (a rendered cylinder cut out of a periodic
     # packing loses beads there) while another appears
-    from tracking.detect import Container
+    from tapjump.tracking.detect import Container
     a = 1.05 * D
     wall = Container((1 * a, 1 * a - 9.5 * D), 20.0 * D)  # the mover's first site touches the wall
     beads, mover = _lattice_taps(5, 2, (1, 2, 2), np.random.default_rng(3))

@@ -7,10 +7,10 @@ import json
 import numpy as np
 import pytest
 
-import acquisition as aq
-from acquisition.errors import ParameterError
-from tracking import TrackConfig, rerun_jumps, track
-from tracking.refine import model_image
+import tapjump.acquisition as aq
+from tapjump.errors import ParameterError
+from tapjump.tracking import TrackConfig, rerun_jumps, track
+from tapjump.tracking.refine import model_image
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -161,7 +161,7 @@ def test_parallel_blocks_on_a_local_dask_cluster_match_serial(tmp_path):
 def test_estimate_psf_recovers_the_widths_of_a_model_stack(psf):
     """The fitted (sigma_z, sigma_xy) of a noisy model stack lie within 4 % of the widths it was made with,
     starting from the voxel size (the default start), from beads 5 um off their true centres."""
-    from tracking.locate import estimate_psf
+    from tapjump.tracking.locate import estimate_psf
 
     rng = np.random.default_rng(3)
     c = _scene()[0]
@@ -193,7 +193,7 @@ def test_a_stage_shift_is_registered_and_the_beads_followed(tmp_path):
 
 
 def test_track_cli_fast_preset_records_its_settings(tmp_path, capsys):
-    from validation.cli import main
+    from tapjump.cli import main
 
     seq = _write(tmp_path, _scene(n_taps=2))
     assert main(["track", str(seq), "--out", str(tmp_path / "out"), "--fast", "--psf-um", "24,12", "-q"]) == 0

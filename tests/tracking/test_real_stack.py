@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tracking import AccuracyWarning
-from validation.cli import main
+from tapjump.tracking import AccuracyWarning
+from tapjump.cli import main
 
 
 def test_peri_stack_tracks_and_draws(peri_stack, tmp_path, capsys):

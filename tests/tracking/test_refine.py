@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tracking._kernels import ball_profile
-from tracking.refine import model_image, refine_stack
+from tapjump.tracking._kernels import ball_profile
+from tapjump.tracking.refine import model_image, refine_stack
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -81,7 +81,7 @@ def test_noisy_fits_are_unbiased_and_their_sigmas_calibrated():
 
 
 def test_beads_touching_the_container_wall_are_not_pulled_by_it():
-    from tracking.refine import wall_darkness
+    from tapjump.tracking.refine import wall_darkness
 
     shape, origin = (40, 110, 110), (0.0, 0.0, 0.0)
     wall = ((660.0, 2100.0), 3000.0)        # axis to the right: the wall crosses the field at x = 600 um
@@ -99,7 +99,7 @@ def test_beads_touching_the_container_wall_are_not_pulled_by_it():
 
 @pytest.mark.parametrize("nz", [20, 60])  # whole stack, and sampled slabs (nz > 7 * max_slabs)
 def test_image_noise_recovers_a_known_signal_dependent_noise(nz):
-    from tracking.refine import image_noise
+    from tapjump.tracking.refine import image_noise
 
     rng = np.random.default_rng(5)
     c = _cluster(rng)
@@ -128,8 +128,8 @@ def test_adaptive_sweeps_continue_until_the_beads_settle():
 
 
 def test_two_fits_on_one_bead_keep_one():
-    from tracking.locate import _not_duplicate
-    from tracking.refine import RefineResult
+    from tapjump.tracking.locate import _not_duplicate
+    from tapjump.tracking.refine import RefineResult
 
     c = np.array([[500.0, 500.0, 500.0], [505.0, 498.0, 503.0], [500.0, 1100.0, 500.0]])
     res = RefineResult(c, np.full(3, R), np.full((3, 4), 0.1), np.zeros((3, 5)), np.array([1.2, 1.0, 1.0]),
@@ -141,7 +141,7 @@ def test_two_fits_on_one_bead_keep_one():
 
 
 def test_colour_classes_are_independent_and_cover_the_active_beads():
-    from tracking.refine import colour_classes, neighbour_lists
+    from tapjump.tracking.refine import colour_classes, neighbour_lists
 
     c = _cluster(np.random.default_rng(0))
     ptr, idx = neighbour_lists(c, np.full(len(c), R), 60.0)
@@ -184,7 +184,7 @@ def test_colour_and_jacobi_sweeps_reach_the_same_centres():
 
 
 def test_fit_grid_is_block_means_with_their_grid_and_noise():
-    from tracking.refine import fit_grid
+    from tapjump.tracking.refine import fit_grid
 
     img = np.arange(5 * 9 * 8, dtype=np.float64).reshape(5, 9, 8)
     g = fit_grid(img, voxel_um=VOX, origin_um=(10.0, 20.0, 30.0), noise=(8.0, 4.0), factors=(2, 4, 4))
@@ -200,7 +200,7 @@ def test_fit_grid_is_block_means_with_their_grid_and_noise():
 
 
 def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius():
-    from tracking.refine import auto_fit_bin
+    from tapjump.tracking.refine import auto_fit_bin
 
     assert auto_fit_bin(300.0, (24.0, 12.0, 12.0)) == (2, 4, 4)
     assert auto_fit_bin(300.0, (48.0, 24.0, 24.0)) == (1, 2, 2)
@@ -209,7 +209,7 @@ def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius():
 
 def test_fits_on_block_means_beat_striding_and_stay_calibrated():
     """(2, 4, 4) block means keep every photon: errors well below every-4th-row fits, sigmas calibrated."""
-    from tracking.refine import fit_grid
+    from tapjump.tracking.refine import fit_grid
 
     rng = np.random.default_rng(3)
     c = _cluster(rng)
@@ -243,7 +243,7 @@ def test_fits_on_block_means_beat_striding_and_stay_calibrated():
 
 def test_unexplained_mask_equals_thresholding_the_rendered_model():
     """The kernel stops at the first bright or explained state of a voxel: the same mask as rendering it all."""
-    from tracking.locate import _unexplained_mask
+    from tapjump.tracking.locate import _unexplained_mask
 
     rng = np.random.default_rng(0)
     shape, vox, org = (60, 80, 80), (24.0, 36.0, 36.0), (12.0, 18.0, 18.0)

@@ -6,10 +6,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-import acquisition as aq
-from simulation.render import RenderParams, Window, render_image
-from tracking import TrackConfig, track
-from tracking.section import resolve_signs
+import tapjump.acquisition as aq
+from tapjump.simulation.render import RenderParams, Window, render_image
+from tapjump.tracking import TrackConfig, track
+from tapjump.tracking.section import resolve_signs
 
 R = 300.0
 
@@ -149,7 +149,7 @@ def test_track_signs_survive_a_noise_flipped_edge_and_the_floor_anchors_them():
     """An odd cycle from one wrong constraint used to send its whole component to each bead's own drift vote
     (here pure noise: the beads do not move).  Now the weakest constraint is given up, the floor fixes the
     global bit and every sign comes out right."""
-    from tracking.section import resolve_track_signs
+    from tapjump.tracking.section import resolve_track_signs
 
     rng = np.random.default_rng(1)
     plane = 550.0
@@ -170,7 +170,7 @@ def test_track_signs_survive_a_noise_flipped_edge_and_the_floor_anchors_them():
 def test_track_signs_split_at_a_jump_across_the_plane():
     """A pocket bead that jumps into a hole of the floor layer keeps its id (the linker follows it) but not its
     side of the plane: the trajectory is cut at the jump and each piece gets its own sign."""
-    from tracking.section import resolve_track_signs
+    from tapjump.tracking.section import resolve_track_signs
 
     rng = np.random.default_rng(2)
     plane = 550.0
@@ -188,7 +188,7 @@ def test_track_signs_split_at_a_jump_across_the_plane():
 
 
 def test_resolve_track_signs_refuses_bad_input():
-    from tracking.section import resolve_track_signs
+    from tapjump.tracking.section import resolve_track_signs
 
     pos, floor = _bilayer_rows(np.random.default_rng(0), 550.0, n_taps=1)
     with pytest.raises(ValueError, match="z_floor_um"):
@@ -245,7 +245,7 @@ def test_section_floor_from_the_sidecar_decides_signs_without_the_cue(tmp_path):
 
 
 def _locate(centres, cue_level, seed=0, size=1800.0):
-    from tracking.section import locate_section
+    from tapjump.tracking.section import locate_section
 
     P = RenderParams.preset("section").replace(container_diameter_um=None, cue_level=cue_level, seed=seed)
     plane = P.section_z_um

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from acquisition.errors import ParameterError
-from simulation.render import RenderParams, render_image
-from validation.crb import _scene, crb_centre, fisher_information
+from tapjump.errors import ParameterError
+from tapjump.simulation.render import RenderParams, render_image
+from tapjump.validation.crb import _scene, crb_centre, fisher_information
 
 #: A small bead (20 px across) under the realistic preset's detector: fast to render and to fit.
 SMALL = RenderParams.preset("realistic", diameter_um=240.0, attenuation_length_um=None, lateral_amplitude=0.0,
@@ -57,7 +57,7 @@ def test_the_tracker_fit_does_not_beat_the_bound():
     Also no more than 1.6 times the bound's variance (the tracker is nearly efficient on an isolated bead),
     so a bound that came out too small would fail here as well.
     """
-    from tracking.refine import refine_stack
+    from tapjump.tracking.refine import refine_stack
 
     crb = crb_centre(SMALL)
     p, win, c, R, _ = _scene(SMALL, None, None, None, SMALL.quadrature)

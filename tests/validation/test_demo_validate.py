@@ -8,8 +8,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from acquisition.errors import SequenceError
-from validation.cli import main
+from tapjump.errors import SequenceError
+from tapjump.cli import main
 
 
 def _tiny_run(tmp_path):
@@ -29,7 +29,7 @@ def _tiny_run(tmp_path):
 
 
 def test_validate_scores_a_rendered_sequence(tmp_path, capsys):
-    from simulation.render import RenderParams, Window, render_sequence
+    from tapjump.simulation.render import RenderParams, Window, render_sequence
 
     params = RenderParams.preset("realistic", container_diameter_um=None, seed=3)
     win = Window((0.0, 2400.0), (0.0, 2400.0), (0.0, 700.0))
@@ -49,11 +49,11 @@ def test_validate_scores_a_rendered_sequence(tmp_path, capsys):
 
 
 def test_validate_refuses_a_sequence_without_truth(tmp_path):
-    import acquisition as aq
+    import tapjump.acquisition as aq
 
     seq = aq.write_sequence(tmp_path / "plain", [np.zeros((4, 8, 8), np.uint16)], taps=[0], voxel_um=(1, 1, 1))
     with pytest.raises(SequenceError, match="no truth.parquet.*Fix: validate sequences written by"):
-        from validation.validate import validate
+        from tapjump.validation.validate import validate
 
         validate(seq, tmp_path / "out")
     assert main(["validate", str(seq)]) == 2

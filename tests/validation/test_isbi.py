@@ -6,8 +6,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from acquisition.errors import ParameterError
-from validation.isbi import isbi_scores, track_distance
+from tapjump.errors import ParameterError
+from tapjump.validation.isbi import isbi_scores, track_distance
 
 EPS = 150.0   # the gate, um (0.5 R for D = 600 um)
 

@@ -6,7 +6,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from validation.score import match_tap, score
+from tapjump.validation.score import match_tap, score
 
 D = 600.0
 
@@ -122,9 +122,9 @@ def test_isbi_leaves_out_border_beads_and_counts_spurious_tracks():
 
 
 def test_crb_rows_with_the_render_model():
-    from simulation.render import RenderParams
+    from tapjump.simulation.render import RenderParams
 
-    from validation.crb import crb_centre
+    from tapjump.validation.crb import crb_centre
 
     p = RenderParams.preset("realistic", diameter_um=240.0)
     t = _truth(n=20, taps=1)

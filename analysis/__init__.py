@@ -1,0 +1,22 @@
+"""Physics of a tracked tap sequence: MSD, van Hove, jump statistics, Voronoi packing, jump gallery.
+
+``tapjump analyze DIR`` (:func:`analyze`) reads the output folder of ``tapjump track``
+(or a simulation run, or a rendered sequence's truth) and writes tables (parquet + CSV),
+figures (PNG) and one report (``report.md``) into ``DIR/analysis/``.  Modules:
+:mod:`~tapjump.analysis.msd`, :mod:`~tapjump.analysis.vanhove`,
+:mod:`~tapjump.analysis.jumpstats`, :mod:`~tapjump.analysis.voronoi`,
+:mod:`~tapjump.analysis.gallery`, :mod:`~tapjump.analysis.report`,
+:mod:`~tapjump.analysis.view`.
+"""
+
+__all__ = ["AnalysisConfig", "analyze", "load_experiment", "trajectories", "layer_data"]
+
+_WHERE = {"AnalysisConfig": "config", "analyze": "report", "load_experiment": "io", "trajectories": "io",
+          "layer_data": "view"}
+
+
+def __getattr__(name):
+    if name in _WHERE:
+        import importlib
+        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

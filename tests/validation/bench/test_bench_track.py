@@ -1,0 +1,162 @@
+"""`tapjump bench track` and `tapjump bench` (no name) end to end on a tiny rendered scene.
+
+One module-scoped run of ``tapjump bench --minimal --repeats 1`` renders the
+``quick`` scene, tracks it with one tracker setting and trackpy, and writes the
+report; the tests check the table against an independent scoring of the same
+positions, the trackpy row, the Pareto PNG, the report, and that a second run
+resumes from the saved rows.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from tapjump.errors import ParameterError
+from tapjump.cli import main
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("bench") / "report"
+    assert main(["bench", "--minimal", "--repeats", "1", "--report-out", str(out)]) == 0
+    return out
+
+
+def _scene(report):
+    from tapjump.acquisition import open_sequence
+    from tapjump.simulation.render import RenderParams
+
+    sp = report / "track" / "scenes" / "quick"
+    return open_sequence(sp), pd.read_parquet(sp / "truth.parquet"), RenderParams.from_json(sp / "render.json")
+
+
+def _score(positions, seq, truth, params):
+    from tapjump.validation.score import score
+
+    return score(positions, truth, diameter_um=seq.diameter_um or 600.0, voxel_um=seq.voxel_um,
+                 origin_um=seq.origin_um, render_params=params)
+
+
+def test_tracker_row_matches_an_independent_scoring(report):
+    from tapjump.validation.bench.track import run_dir_name
+
+    table = pd.read_csv(report / "track" / "bench_track.csv")
+    assert set(table["method"]) == {"trackpy tuned", "tapjump fast, psf given"}
+    row = table.set_index("method").loc["tapjump fast, psf given"]
+    seq, truth, params = _scene(report)
+    run_dir = report / "track" / "runs" / "quick" / run_dir_name("fast, psf given")
+    pos = pd.read_parquet(run_dir / "positions.parquet")
+    sc = _score(pos, seq, truth, params)
+    for a in "xyz":
+        assert row[f"rmse_{a}_D"] == pytest.approx(sc.value(f"rmse_{a}_D"), rel=1e-9)
+    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(sc.value(f"rmse_{a}_D") ** 2 for a in "xyz") / 3))
+    assert row["recall"] == pytest.approx(sc.value("recall"))
+    assert row["precision"] == pytest.approx(sc.value("precision"))
+    assert row["rmse_over_crb_x"] == pytest.approx(sc.value("rmse_over_crb_x"))
+    # the per-tap timings are the tracker's own, from its run.json
+    run = json.loads((run_dir / "run.json").read_text())
+    assert row["first_tap_s"] == pytest.approx(run["taps"][0]["seconds"])
+    assert row["later_tap_s"] == pytest.approx(np.median([t["seconds"] for t in run["taps"][1:]]))
+    assert json.loads(row["config"])["psf_sigma_um"] == [params.psf_sigma_z_um, params.psf_sigma_xy_um]
+    assert row["taps"] == len(seq) == 2
+
+
+def test_trackpy_row_exists_and_is_scored(report):
+    from tapjump.validation.bench.track import trackpy_baseline
+
+    row = pd.read_csv(report / "track" / "bench_track.csv").set_index("method").loc["trackpy tuned"]
+    seq, truth, params = _scene(report)
+    pos, secs, link_s = trackpy_baseline(seq, diameter_um=seq.diameter_um or 600.0, variant="tuned")
+    assert len(secs) == len(seq) and link_s >= 0 and pos["particle"].notna().all()
+    sc = _score(pos, seq, truth, params)
+    assert sc.value("recall") > 0.5   # the tuned variant finds most beads of the quick scene
+    assert row["recall"] == pytest.approx(sc.value("recall"))
+    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(sc.value(f"rmse_{a}_D") ** 2 for a in "xyz") / 3))
+    assert row["first_tap_s"] > 0 and row["later_tap_s"] > 0
+
+
+def test_outputs_pareto_markdown_and_resume(report, capsys):
+    import matplotlib.image
+
+    out = report / "track"
+    img = matplotlib.image.imread(out / "pareto.png")
+    assert img.ndim == 3 and img.shape[0] > 100 and img.shape[1] > 100
+    md = (out / "bench_track.md").read_text()
+    assert "| quick | 32x80x80 | trackpy tuned |" in md and "Against trackpy" in md
+    meta = json.loads((out / "bench_track.json").read_text())
+    assert meta["config"]["scenes"] == ["quick"] and meta["machine"]["cores"] >= 1
+    rows = sorted(p.name for p in (out / "rows").glob("*.json"))
+    assert rows == ["quick__tapjump_fast__psf_given.json", "quick__trackpy_tuned.json"]
+    before = pd.read_csv(out / "bench_track.csv")
+    # the same command again: every row is kept from rows/, nothing re-run
+    assert main(["bench", "track", "--quick", "--out", str(out), "--settings", "fast, psf given;",
+                 "--trackpy", "tuned", "--n-taps", "2"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.count("done before, kept") == 2
+    pd.testing.assert_frame_equal(pd.read_csv(out / "bench_track.csv"), before)
+    # other scenes into the same folder are refused, not mixed with these rows
+    with pytest.raises(ParameterError, match="seed"):
+        from tapjump.validation.bench.track import BenchTrackConfig, bench_track
+
+        bench_track(BenchTrackConfig(out=str(out), scenes=["quick"], n_taps=2, seed=5), progress=False)
+
+
+def test_report_has_machine_date_and_medians(report):
+    text = (report / "bench_report.md").read_text()
+    data = json.loads((report / "bench_report.json").read_text())
+    m = data["machine_before"]
+    assert m["cpu"] in text and f"{m['cores']} cores" in text and m["date_utc"] in text
+    assert "load (1/5/15 min)" in text and "median of 1 repeated run" in text
+    for section in ("## Simulator", "## Renderer", "## Tracker against trackpy"):
+        assert section in text
+    sim = data["sim"]["scaling"][0]
+    assert f"| {sim['N']} |" in text and sim["s_per_tap"] == pytest.approx(np.median(sim["repeats_s_per_tap"]))
+    assert data["render"]["fast_median_s"] == pytest.approx(np.median(data["render"]["fast_s"]))
+    assert "tapjump fast, psf given" in text and "trackpy tuned" in text
+
+
+def test_report_builder_takes_the_medians_it_is_given():
+    from tapjump.validation.bench.report import BenchReportConfig, build_report
+
+    mach = {"date_utc": "2026-01-01 00:00 UTC", "cpu": "Test CPU", "cores": 2, "platform": "p", "python": "3",
+            "load_1_5_15": [1.0, 2.0, 3.0]}
+    sim = {"scaling": [{"N": 256, "floor_R": 8.0, "s_per_tap": 0.02, "repeats_s_per_tap": [0.03, 0.02, 0.01]}]}
+    render = {"shape": [4, 8, 8], "voxels": 256, "fast_s": [1.0, 3.0, 2.0], "fast_median_s": 2.0,
+              "fast_voxels_per_s": 128.0}
+    rows = [{"scene": "s", "shape": "4x8x8", "method": "trackpy tuned", "first_tap_s": 1.0, "later_tap_s": 1.0,
+             "recall": 0.9, "precision": 1.0, "rmse_D": 0.04},
+            {"scene": "s", "shape": "4x8x8", "method": "tapjump default", "first_tap_s": 4.0, "later_tap_s": 0.5,
+             "recall": 1.0, "precision": 1.0, "rmse_D": 0.001}]
+    text = build_report(mach, mach, sim, render, rows, BenchReportConfig(repeats=3))
+    assert "| 256 | 8 | 0.0200 | 78.12 | 0.0300, 0.0200, 0.0100 |" in text
+    assert "| 2 | 1, 3, 2 |" in text
+    assert "tapjump default: first tap 0.25x, later taps 2x, centre RMSE 40x" in text
+
+
+def test_pareto_flags_and_ratios():
+    from tapjump.validation.bench.track import _pareto_flags, ratios
+
+    t = pd.DataFrame({"scene": ["a"] * 4, "method": ["trackpy tuned", "tapjump x", "tapjump y", "tapjump z"],
+                      "s_per_stack": [1.0, 2.0, 3.0, 0.5], "first_tap_s": [1.0, 4.0, 3.0, 0.5],
+                      "later_tap_s": [1.0, 2.0, 3.0, 0.5], "rmse_D": [0.04, 0.001, 0.002, 0.05],
+                      "recall": [0.8, 1.0, 1.0, 1.0]})
+    assert list(_pareto_flags(t)) == [True, True, False, True]   # y is slower and worse than x
+    r = ratios(t).set_index("method")
+    assert r.loc["tapjump x", "later_tap_speedup"] == pytest.approx(0.5)
+    assert r.loc["tapjump x", "rmse_ratio"] == pytest.approx(40.0)
+
+
+def test_bad_parameters_are_clear():
+    from tapjump.validation.bench.track import BenchTrackConfig
+
+    with pytest.raises(ParameterError, match="scene 'huge'"):
+        BenchTrackConfig(scenes=["huge"])
+    with pytest.raises(ParameterError, match="tracker setting"):
+        BenchTrackConfig(settings=["turbo"])
+    with pytest.raises(ParameterError, match="repeats"):
+        BenchTrackConfig(repeats=0)
