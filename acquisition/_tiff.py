@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import math
-import os
 import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass

@@ -7,6 +7,7 @@ import json
 import math
 from dataclasses import dataclass
 
+from tapjump.conventions import AMBIGUOUS_D, JUMP_D, LAYER_D
 from tapjump.errors import ParameterError
 
 __all__ = ["AnalysisConfig"]
@@ -36,7 +37,7 @@ class AnalysisConfig:
     bootstrap : int
         Resamples of beads for the sampling errors of alpha_2 and of the rates.
     jump_D : float
-        A jump is a net displacement of at least ``jump_D`` between consecutive images (DESIGN.md).
+        A jump is a net displacement of at least ``jump_D`` between consecutive images (:data:`tapjump.conventions.JUMP_D`).
     ambiguous_D : float
         Displacements between ``ambiguous_D`` and ``jump_D`` are ambiguous (reported, not counted).
     early_taps : int
@@ -64,14 +65,14 @@ class AnalysisConfig:
     """
 
     diameter_um: float | None = None
-    layer_D: float = 1.0
+    layer_D: float = LAYER_D
     msd_origin: str = "start"
     fit_ranges: tuple = ((1, 10), (10, 100), (100, 1000), (1000, 10000))
     window_taps: int | None = None
     bins: int = 41
     bootstrap: int = 200
-    jump_D: float = 0.25
-    ambiguous_D: float = 0.15
+    jump_D: float = JUMP_D
+    ambiguous_D: float = AMBIGUOUS_D
     early_taps: int = 250
     lift_off_gamma: float = 1.0
     gamma_bins: int = 8

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM
 from tapjump.errors import SequenceError
 
 __all__ = ["Experiment", "load_experiment", "trajectories", "POSITION_KEYS"]
@@ -158,13 +159,13 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
     catalogue, meta, seq_path, z_floor, missing_seq = None, {}, None, None, None
     if path.is_file():
         pos = _read_table(path)
-        kind, D = "tracked", diameter_um or 600.0
+        kind, D = "tracked", diameter_um or DIAMETER_UM
     elif (path / "positions.parquet").is_file():
         pos = _read_table(path / "positions.parquet")
         meta = _read_json(path / "run.json") if (path / "run.json").is_file() else {}
         jp = path / "jumps.parquet"
         catalogue = _read_table(jp) if jp.is_file() else None
-        D = float(diameter_um or meta.get("diameter_um") or 600.0)
+        D = float(diameter_um or meta.get("diameter_um") or DIAMETER_UM)
         inp = (meta.get("input") or {}).get("path")
         if inp:
             for cand in (Path(inp), path / inp):     # as written, or relative to the tracked folder
@@ -178,7 +179,7 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
     elif (path / "positions.zarr").exists():
         from tapjump.simulation.render import load_positions
 
-        D = float(diameter_um or 600.0)
+        D = float(diameter_um or DIAMETER_UM)
         src = load_positions(path, diameter_um=D)
         rows = []
         for t in src.taps:
@@ -192,7 +193,7 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
     elif (path / "truth.parquet").is_file():
         pos = _read_table(path / "truth.parquet")
         meta = _read_json(path / "sequence.json") if (path / "sequence.json").is_file() else {}
-        D = float(diameter_um or meta.get("diameter_um") or 600.0)
+        D = float(diameter_um or meta.get("diameter_um") or DIAMETER_UM)
         if "copy" in pos.columns:
             big = int(pos["particle"].max()) + 1
             pos = pos.assign(particle=pos["particle"].astype(np.int64) + big * pos["copy"].astype(np.int64))

@@ -1,7 +1,7 @@
 """Jump statistics: per tap and cumulative, early fraction, length and direction, rate against Gamma.
 
-A jump at tap t compares images t-1 and t.  The shared definition (DESIGN.md) is a net
-displacement of at least ``jump_D`` (0.25 D); :func:`find_jumps` applies it to any positions
+A jump at tap t compares images t-1 and t.  The shared definition (:data:`tapjump.conventions.JUMP_D`) is a net
+displacement of at least ``jump_D`` (0.25 D); :func:`threshold_jumps` applies it to any positions
 table (tracked, simulated or true), so the tracker's positions and the truth are counted the
 same way.  The tracker's own catalogue (``jumps.parquet``, relative to the layer mean) can be
 analysed by the same functions.
@@ -12,16 +12,17 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import AMBIGUOUS_D, CATALOGUE_CORE_COLUMNS, JUMP_D
+
 from .vanhove import displacements
 
-__all__ = ["find_jumps", "per_tap", "summary", "length_direction", "rate_vs_gamma", "CATALOGUE_COLUMNS"]
+__all__ = ["threshold_jumps", "per_tap", "summary", "length_direction", "rate_vs_gamma", "CATALOGUE_COLUMNS"]
 
-CATALOGUE_COLUMNS = ["tap", "particle", "x_um", "y_um", "z_um", "x_before_um", "y_before_um", "z_before_um",
-                     "dx_um", "dy_um", "dz_um", "d_um", "d_D", "downward"]
+CATALOGUE_COLUMNS = CATALOGUE_CORE_COLUMNS
 
 
-def find_jumps(positions: pd.DataFrame, *, diameter_um: float, jump_D: float = 0.25,
-               ambiguous_D: float = 0.15, disp: pd.DataFrame | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
+def threshold_jumps(positions: pd.DataFrame, *, diameter_um: float, jump_D: float = JUMP_D,
+               ambiguous_D: float = AMBIGUOUS_D, disp: pd.DataFrame | None = None) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Jumps by the shared definition: a net displacement >= ``jump_D`` between consecutive images.
 
     Parameters

@@ -21,6 +21,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import LAYER_D, layer_index
 from tapjump.errors import ParameterError
 
 __all__ = ["layer_drift", "remove_layer_drift", "msd", "fit_exponent"]
@@ -41,11 +42,7 @@ def _steps(positions: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
-def _layer_of(z_um, z0_um, layer_um):
-    return np.floor((np.asarray(z_um, float) - z0_um) / layer_um).astype(np.int64)
-
-
-def layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float = 1.0,
+def layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float = LAYER_D,
                 z0_um: float | None = None) -> pd.DataFrame:
     """Median step of each horizontal layer between consecutive images.
 
@@ -71,7 +68,7 @@ def layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float =
     z0 = float(positions["z_um"].min()) if z0_um is None else float(z0_um)
     s = _steps(positions)
     s = s[s["tap"] - s["prev_tap"] == 1]
-    s = s.assign(layer=_layer_of(s["z_prev_um"], z0, layer_D * diameter_um))
+    s = s.assign(layer=layer_index(s["z_prev_um"], z0, layer_D * diameter_um))
     g = s.groupby(["tap", "layer"])
     d = g[["dx_um", "dy_um", "dz_um"]].median()
     d.columns = ["drift_x_um", "drift_y_um", "drift_z_um"]
@@ -81,7 +78,7 @@ def layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float =
     return d
 
 
-def remove_layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float = 1.0,
+def remove_layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: float = LAYER_D,
                        z0_um: float | None = None) -> pd.DataFrame:
     """Positions with each layer's accumulated drift removed (same rows and columns).
 
@@ -110,7 +107,7 @@ def remove_layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: 
     if len(taps) < 2:
         return p.sort_values(["tap", "particle"], kind="stable").reset_index(drop=True)
     t_lo, t_hi = int(taps[0]), int(taps[-1])
-    layers = _layer_of(p["z_um"], z0, layer_um)
+    layers = layer_index(p["z_um"], z0, layer_um)
     l_lo, l_hi = int(layers.min()), int(layers.max())
     nt, nl = t_hi - t_lo + 1, l_hi - l_lo + 1
     steps = _steps(p)
@@ -125,7 +122,7 @@ def remove_layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: 
         d = drift[(drift["layer"] >= l_lo) & (drift["layer"] <= l_hi)]
         inc[d["layer"].to_numpy() - l_lo, d["tap"].to_numpy() - t_lo] = d[f"drift_{ax}_um"].to_numpy()
         C[k] = np.cumsum(inc, axis=1)
-    lay = np.clip(_layer_of(steps["z_prev_um"], z0, layer_um), l_lo, l_hi) - l_lo
+    lay = np.clip(layer_index(steps["z_prev_um"], z0, layer_um), l_lo, l_hi) - l_lo
     ti, tp_ = steps["tap"].to_numpy() - t_lo, steps["prev_tap"].to_numpy() - t_lo
     corr = np.stack([steps[f"d{c}"].to_numpy() - (C[k, lay, ti] - C[k, lay, tp_]) for k, c in enumerate(_COLS)], 1)
     # rebuild each trajectory: first position + cumulative corrected steps
@@ -144,7 +141,7 @@ def remove_layer_drift(positions: pd.DataFrame, *, diameter_um: float, layer_D: 
 
 
 def msd(positions: pd.DataFrame, *, diameter_um: float, origin: str = "start", max_lag: int | None = None,
-        drift: str = "raw", layer_D: float = 1.0, z0_um: float | None = None) -> pd.DataFrame:
+        drift: str = "raw", layer_D: float = LAYER_D, z0_um: float | None = None) -> pd.DataFrame:
     """Mean squared displacement per axis and total, over beads.
 
     Parameters

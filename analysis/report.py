@@ -177,7 +177,7 @@ def compute(exp: Experiment, config: AnalysisConfig | None = None, *, taplog=Non
     if multi and "late" not in win:
         notes.append("a single displacement tap: the van Hove distribution has one window (early = late)")
     # --- jumps
-    shared, amb = jumpstats.find_jumps(pos, diameter_um=D, jump_D=cfg.jump_D, ambiguous_D=cfg.ambiguous_D, disp=dr)
+    shared, amb = jumpstats.threshold_jumps(pos, diameter_um=D, jump_D=cfg.jump_D, ambiguous_D=cfg.ambiguous_D, disp=dr)
     t["jumps_shared"] = shared
     t["jumps_ambiguous"] = amb
     if exp.catalogue is not None:

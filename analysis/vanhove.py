@@ -1,6 +1,6 @@
 """Displacement distributions per tap (van Hove), Gaussian fits and the non-Gaussian parameter.
 
-A displacement "at tap t" compares images t-1 and t of the same bead (DESIGN.md).  The
+A displacement "at tap t" compares images t-1 and t of the same bead (docs/contracts.md).  The
 non-Gaussian parameter of one Cartesian component is alpha_2 = <dx⁴> / (3 <dx²>²) - 1 on the
 centred displacements (0 for a Gaussian), and of the 3D vector alpha_2 = 3 <dr⁴> / (5 <dr²>²) - 1.
 Its sampling error is the standard deviation over bootstrap resamples of whole beads (a bead's
@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM, LAYER_D
 from tapjump.errors import ParameterError
 
 from .msd import _steps, remove_layer_drift
@@ -19,7 +20,7 @@ from .msd import _steps, remove_layer_drift
 __all__ = ["displacements", "windows", "alpha2", "van_hove"]
 
 
-def displacements(positions: pd.DataFrame, *, diameter_um: float, drift: str = "raw", layer_D: float = 1.0,
+def displacements(positions: pd.DataFrame, *, diameter_um: float, drift: str = "raw", layer_D: float = LAYER_D,
                   z0_um: float | None = None) -> pd.DataFrame:
     """Per-tap displacement of every bead seen in two consecutive images.
 
@@ -146,7 +147,7 @@ def _gauss(x, amp, mu, sig):
 
 
 def van_hove(disp: pd.DataFrame, *, win: dict, bins: int = 41, bootstrap: int = 200,
-             seed: int = 0, diameter_um: float = 600.0) -> tuple[pd.DataFrame, pd.DataFrame]:
+             seed: int = 0, diameter_um: float = DIAMETER_UM) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Histograms of dx, dy, dz per window with Gaussian fits and alpha_2.
 
     Parameters

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM
 from tapjump.errors import ParameterError
 
 __all__ = ["layer_data", "view", "NAPARI_MISSING"]
@@ -21,7 +22,7 @@ NAPARI_MISSING = ("`tapjump view` needs napari, which is not installed. Fix: pip
 
 
 def layer_data(positions: pd.DataFrame, *, seq=None, catalogue: pd.DataFrame | None = None,
-               diameter_um: float = 600.0) -> list:
+               diameter_um: float = DIAMETER_UM) -> list:
     """The viewer's layers as (data, kwargs, layer type) tuples.
 
     Parameters

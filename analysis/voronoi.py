@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import LAYER_D
+
 __all__ = ["voronoi_cells", "phi_summary", "neighbour_changes"]
 
 
@@ -72,7 +74,7 @@ def _interior_cells(pts: np.ndarray, edge_um: float):
     return inside, vol, hd
 
 
-def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 0.0, layer_D: float = 1.0,
+def voronoi_cells(positions: pd.DataFrame, *, diameter_um: float, edge_D: float = 0.0, layer_D: float = LAYER_D,
                   z0_um: float | None = None, progress: bool = False) -> pd.DataFrame:
     """Voronoi cell volume and local packing fraction of every interior bead at every tap.
 

@@ -4,6 +4,8 @@ Every stage reads its defaults from here, so a threshold or a column list has
 one definition.  The file contracts these columns belong to are described in
 ``docs/contracts.md``.
 
+This module imports only the standard library (the command line reads it).
+
 Frame and units: one frame for every table, the image frame, z up; positions
 in micrometres (``x_um, y_um, z_um``); image ``t`` is the packing after tap
 ``t`` and image 0 the packing before the first tap; displacements "at tap t"
@@ -13,12 +15,10 @@ radius R internally and says so in its ``run.json``.
 
 from __future__ import annotations
 
-import numpy as np
-
 __all__ = [
     "DIAMETER_UM", "JUMP_D", "AMBIGUOUS_D", "SIM_JUMP_THRESHOLDS_D", "LAYER_D",
     "XYZ_UM", "POSITION_COLUMNS", "JUMP_COLUMNS", "CATALOGUE_CORE_COLUMNS", "TRUTH_COLUMNS",
-    "SECTION_TRUTH_COLUMNS", "PHI_COLUMNS", "layer_index",
+    "SECTION_TRUTH_COLUMNS", "PHI_COLUMNS", "SIM_JUMP_COLUMNS", "layer_index",
 ]
 
 #: Default bead diameter D, µm (the paper's glass beads).  Used when neither the
@@ -63,12 +63,17 @@ TRUTH_COLUMNS = ["tap", "particle", "x_um", "y_um", "z_um", "r_um", "visible", "
 #: Extra truth columns of a single-section sequence.
 SECTION_TRUTH_COLUMNS = ["r_apparent_um", "above"]
 
+#: ``jumps.parquet`` of a simulation run (one row per sphere and tap with a net displacement of at
+#: least the smallest of :data:`SIM_JUMP_THRESHOLDS_D`; positions in R, displacements in D).
+SIM_JUMP_COLUMNS = ["tap", "sphere", "x_before", "y_before", "z_before", "x_after", "y_after",
+                    "z_after", "d_D", "dz_D"]
+
 #: ``phi.csv`` of a simulation run: the contract's columns, in this order (more may follow).
 PHI_COLUMNS = ("tap", "phi_bulk", "mean_disp_D", "jumps_020", "jumps_025", "jumps_035", "sweeps",
                "capped", "min_gap_R")
 
 
-def layer_index(z, z0, thickness) -> np.ndarray:
+def layer_index(z, z0, thickness):
     """Index of the horizontal layer each height falls in.
 
     Layer k holds heights in ``[z0 + k * thickness, z0 + (k + 1) * thickness)``.
@@ -87,4 +92,6 @@ def layer_index(z, z0, thickness) -> np.ndarray:
     numpy.ndarray of int64
         ``floor((z - z0) / thickness)``; heights below ``z0`` get negative indices.
     """
+    import numpy as np  # here, so that the command line's modules can read the constants without numpy
+
     return np.floor((np.asarray(z, dtype=float) - z0) / thickness).astype(np.int64)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from tapjump.conventions import DIAMETER_UM
+
 
 def _track(args) -> int:
     from tapjump.acquisition import open_sequence
@@ -15,7 +17,7 @@ def _track(args) -> int:
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
     preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin,
-                            radius_um=0.5 * (args.diameter_um or seq.diameter_um or 600.0), voxel_um=seq.voxel_um)
+                            radius_um=0.5 * (args.diameter_um or seq.diameter_um or DIAMETER_UM), voxel_um=seq.voxel_um)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
                       warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um, **preset)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)

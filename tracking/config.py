@@ -7,6 +7,7 @@ import json
 import math
 from dataclasses import dataclass
 
+from tapjump.conventions import AMBIGUOUS_D, LAYER_D
 from tapjump.errors import ParameterError
 
 
@@ -97,7 +98,7 @@ class TrackConfig:
         A jump moves more than ``jump_ratio`` times its layer's mean displacement ...
     jump_min_D : float
         ... and more than this absolute floor, in D (default 0.15 D: where
-        DESIGN.md's ambiguous band starts; 0.1 D catalogued real 0.12-0.135 D
+        the ambiguous band starts, :data:`tapjump.conventions.AMBIGUOUS_D`; 0.1 D catalogued real 0.12-0.135 D
         moves that the shared definition calls no jump).
     cage_min_change : int
         Neighbours lost plus gained (Delaunay) for the cage test to count as broken.
@@ -153,9 +154,9 @@ class TrackConfig:
     search_range_D: float = 0.95
     jump_search_D: float = 2.0
     memory: int = 3
-    layer_D: float = 1.0
+    layer_D: float = LAYER_D
     jump_ratio: float = 10.0
-    jump_min_D: float = 0.15
+    jump_min_D: float = AMBIGUOUS_D
     cage_min_change: int = 2
     workers: int = 1
     max_shift_D: float = 0.5

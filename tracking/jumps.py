@@ -7,7 +7,7 @@ layer's median drift) is compared with its layer's typical displacement (the
 mean over the layer, the largest displacements excluded so a jumper does not
 raise its own reference); a candidate must exceed ``jump_ratio`` times that
 mean and the absolute floor ``jump_min_D``, or have moved at least the shared
-jump threshold (0.25 D, DESIGN.md) whatever its layer did: near the free
+jump threshold (:data:`tapjump.conventions.JUMP_D`, 0.25 D) whatever its layer did: near the free
 surface in early taps whole layers flow by 0.05-0.15 D per tap, and a bead that
 drops 0.3-0.45 D there is only 2-4 times its layer's mean.  The cage test
 compares the bead's Delaunay neighbours before and after the tap.  A candidate
@@ -19,15 +19,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .link import _layers, _steps
+from tapjump.conventions import AMBIGUOUS_D, JUMP_COLUMNS, JUMP_D, LAYER_D, layer_index
 
-__all__ = ["JUMP_COLUMNS", "find_jumps", "delaunay_neighbours"]
+from .link import _steps
 
-JUMP_COLUMNS = ["tap", "particle", "x_um", "y_um", "z_um", "x_before_um", "y_before_um", "z_before_um",
-                "dx_um", "dy_um", "dz_um", "d_um", "d_D", "layer", "layer_mean_d_um", "ratio", "neighbours_lost",
-                "neighbours_gained", "downward", "score"]
+__all__ = ["JUMP_COLUMNS", "catalogue_jumps", "delaunay_neighbours"]
 
-SHARED_JUMP_D = 0.25
 
 
 def delaunay_neighbours(points: np.ndarray, ids: np.ndarray) -> dict[int, set[int]]:
@@ -44,8 +41,8 @@ def delaunay_neighbours(points: np.ndarray, ids: np.ndarray) -> dict[int, set[in
     return out
 
 
-def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10.0, jump_min_D: float = 0.15,
-               layer_D: float = 1.0, cage_min_change: int = 2, trim: float = 5.0) -> tuple[pd.DataFrame, str]:
+def catalogue_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10.0,
+                    jump_min_D: float = AMBIGUOUS_D, layer_D: float = LAYER_D, cage_min_change: int = 2, trim: float = 5.0) -> tuple[pd.DataFrame, str]:
     """Jump catalogue of a linked positions table.
 
     Parameters
@@ -78,7 +75,7 @@ def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10
     st = _steps(traj)
     if st.empty:
         return pd.DataFrame(columns=JUMP_COLUMNS), "no bead was linked across two consecutive taps"
-    st["layer"] = _layers(st["z_before_um"], diameter_um, layer_D, z0=float(traj["z_um"].min()))
+    st["layer"] = layer_index(st["z_before_um"], float(traj["z_um"].min()), layer_D * diameter_um)
     g = st.groupby(["tap", "layer"])
     for ax in "xyz":
         st[f"r{ax}"] = st[f"d{ax}_um"] - g[f"d{ax}_um"].transform("median")
@@ -90,10 +87,10 @@ def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10
     st["d_um"] = np.sqrt(st["dx_um"] ** 2 + st["dy_um"] ** 2 + st["dz_um"] ** 2)
     st["d_D"] = st["d_um"] / diameter_um
     relative = (st["ratio"] > jump_ratio) & (st["d_res"] > jump_min_D * diameter_um)
-    cand = st[relative | (st["d_D"] >= SHARED_JUMP_D)].copy()
+    cand = st[relative | (st["d_D"] >= JUMP_D)].copy()
     if cand.empty:
         return pd.DataFrame(columns=JUMP_COLUMNS), (f"no displacement above {jump_ratio:g} x its layer mean and "
-                                                    f"{jump_min_D:g} D, nor of {SHARED_JUMP_D:g} D or more")
+                                                    f"{jump_min_D:g} D, nor of {JUMP_D:g} D or more")
     lost, gained = [], []
     frames = {t: f for t, f in traj.groupby("tap")}
     taps = np.sort(traj["tap"].unique())
@@ -114,7 +111,7 @@ def find_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10
     cand["neighbours_lost"] = lost
     cand["neighbours_gained"] = gained
     broken = (cand["neighbours_lost"] + cand["neighbours_gained"]) >= cage_min_change
-    jumps = cand[broken | (cand["d_D"] >= SHARED_JUMP_D)].copy()
+    jumps = cand[broken | (cand["d_D"] >= JUMP_D)].copy()
     if jumps.empty:
         return pd.DataFrame(columns=JUMP_COLUMNS), "displacement candidates found, but none broke its cage"
     jumps["downward"] = jumps["dz_um"] < 0

@@ -132,11 +132,6 @@ def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None,
     return shift * vox
 
 
-def _layers(z_um, diameter_um, layer_D, z0=None):
-    z0 = np.nanmin(z_um) if z0 is None else z0
-    return np.floor((np.asarray(z_um) - z0) / (layer_D * diameter_um)).astype(np.int64)
-
-
 def stitch_jumps(frame, particle, pos_um, eligible, *, diameter_um: float, max_D: float, memory: int) -> np.ndarray:
     """Join trajectories broken by a jump longer than the linking range.
 

@@ -23,15 +23,14 @@ from tapjump.files import atomic_path, atomic_write_text
 from tapjump.errors import ParameterError, SequenceError
 
 from .config import TrackConfig
-from .jumps import JUMP_COLUMNS, find_jumps
+from tapjump.conventions import DIAMETER_UM, JUMP_COLUMNS, JUMP_D, POSITION_COLUMNS
+
+from .jumps import catalogue_jumps
 from .link import link_taps, phase_spectrum, register_shift
 from .locate import BEAD_COLUMNS, SceneInfo, locate_stack
 
 __all__ = ["track", "TrackResult", "POSITION_COLUMNS", "rerun_jumps"]
 
-POSITION_COLUMNS = ["tap", "particle", "x_um", "y_um", "z_um", "r_um", "sigma_x_um", "sigma_y_um", "sigma_z_um",
-                    "sigma_r_um", "n_slices", "edge", "visible", "chi", "frame", "x", "y", "z"]
-DEFAULT_DIAMETER_UM = 600.0
 
 
 @dataclass
@@ -153,7 +152,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     config = config or TrackConfig()
     if not hasattr(seq, "taps"):
         seq = open_sequence(seq, **open_kwargs)
-    diameter = config.diameter_um or seq.diameter_um or DEFAULT_DIAMETER_UM
+    diameter = config.diameter_um or seq.diameter_um or DIAMETER_UM
     _check_geometry(seq, diameter)
     radius = 0.5 * diameter
     tmp_dir = None
@@ -192,7 +191,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     shifts = pd.DataFrame([{k: s[k] for k in ("tap", "shift_z_um", "shift_y_um", "shift_x_um")} for s in stats])
     wall = (stats[0].get("scene") or {}).get("container") if stats else None
     positions = _positions(beads, seq, diameter, config, shifts, wall)
-    jumps, reason = find_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
+    jumps, reason = catalogue_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
                                jump_min_D=config.jump_min_D, layer_D=config.layer_D,
                                cage_min_change=config.cage_min_change) if len(positions) else \
         (pd.DataFrame(columns=JUMP_COLUMNS), "no beads found")
@@ -215,7 +214,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
                     "warm_taps": len(warm), "mean_skipped_fraction_warm": float(np.mean([s["skipped_fraction"]
                                                                                         for s in warm])) if warm else 0.0,
                     "seconds": time.perf_counter() - t_start},
-        "jump_threshold_D": 0.25,
+        "jump_threshold_D": JUMP_D,
     }
     if out is not None:
         _write_outputs(out_dir, positions, jumps, run, csv)
@@ -434,7 +433,7 @@ def rerun_jumps(out_dir, *, jump_ratio=None, jump_min_D=None, cage_min_change=No
     cfg = cfg.replace(**{k: v for k, v in dict(jump_ratio=jump_ratio, jump_min_D=jump_min_D,
                                                 cage_min_change=cage_min_change).items() if v is not None})
     positions = pd.read_parquet(pos_path)
-    jumps, reason = find_jumps(positions, diameter_um=run["diameter_um"], jump_ratio=cfg.jump_ratio,
+    jumps, reason = catalogue_jumps(positions, diameter_um=run["diameter_um"], jump_ratio=cfg.jump_ratio,
                                jump_min_D=cfg.jump_min_D, layer_D=cfg.layer_D, cage_min_change=cfg.cage_min_change)
     run["config"] = cfg.to_dict()
     run["summary"]["n_jumps"] = int(len(jumps))

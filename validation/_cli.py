@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from tapjump.conventions import DIAMETER_UM
+
 #: ``tapjump bench NAME`` -> module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 BENCHMARKS = {
     "io": "tapjump.validation.bench.io",
@@ -46,7 +48,7 @@ def _validate(args) -> int:
         from tapjump.tracking.config import preset_changes
 
         seq = open_sequence(args.seq)
-        preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin, radius_um=0.5 * (seq.diameter_um or 600.0),
+        preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin, radius_um=0.5 * (seq.diameter_um or DIAMETER_UM),
                                 voxel_um=seq.voxel_um)
     cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
                       **preset)

@@ -4,7 +4,7 @@ Matching is per tap by optimal assignment (Hungarian) with a gate of 0.5 R.
 Detection is scored on the beads whose centre lies inside the imaged volume
 with at least half of the bead visible (``visible >= 0.5``); found beads
 matched to other truth beads (cut by the border) are neither hits nor false
-positives.  Jumps follow DESIGN.md: a truth jump is a net displacement of at
+positives.  Jumps follow docs/contracts.md (:mod:`tapjump.conventions`): a truth jump is a net displacement of at
 least 0.25 D between consecutive images; truth displacements between 0.15 D
 and 0.25 D are ambiguous and count neither as missed nor as false.
 Whole trajectories are scored with the ISBI measures (:mod:`tapjump.validation.isbi`,
@@ -19,6 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+
+from tapjump.conventions import AMBIGUOUS_D, JUMP_D
 
 __all__ = ["match_tap", "score", "Score"]
 
@@ -83,7 +85,7 @@ def _ks_pixel_locking(found_frac, true_frac):
 
 
 def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, voxel_um, origin_um,
-          jumps: pd.DataFrame | None = None, jump_D: float = 0.25, ambiguous_D: float = 0.15,
+          jumps: pd.DataFrame | None = None, jump_D: float = JUMP_D, ambiguous_D: float = AMBIGUOUS_D,
           render_params=None) -> Score:
     """Compare tracked positions (and the jump catalogue) with the truth table.
 

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM
 from tapjump.files import atomic_path, atomic_write_text
 from tapjump.errors import SequenceError
 
@@ -154,7 +155,7 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     t0 = time.perf_counter()
     res = track(seq, out, config=config, progress=progress)
     seconds = time.perf_counter() - t0
-    sc = score(res.positions, truth, diameter_um=seq.diameter_um or 600.0, voxel_um=seq.voxel_um,
+    sc = score(res.positions, truth, diameter_um=seq.diameter_um or DIAMETER_UM, voxel_um=seq.voxel_um,
                origin_um=seq.origin_um, jumps=res.jumps, render_params=params)
     with atomic_path(out / "score.csv") as tmp:
         sc.table.to_csv(tmp, index=False)
@@ -165,7 +166,7 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     atomic_write_text(out / "validate.json", json.dumps({
         "sequence": str(seqdir), "track_config": config.to_dict(), "tracker_seconds": seconds,
         "render": None if params is None else params.name}, indent=2))
-    diameter = seq.diameter_um or 600.0
+    diameter = seq.diameter_um or DIAMETER_UM
     plot_validation(sc, res.positions, truth, diameter_um=diameter, path=out / "validation.png")
     if len(res.positions):
         from tapjump.tracking.plots import overlay_slices

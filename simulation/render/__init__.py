@@ -43,6 +43,7 @@ from typing import Iterator
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM, JUMP_D
 from tapjump.errors import ParameterError, SequenceError
 
 __all__ = [
@@ -198,7 +199,7 @@ class RenderParams:
     """
 
     name: str = "custom"
-    diameter_um: float = 600.0
+    diameter_um: float = DIAMETER_UM
     voxel_um: tuple = (24.0, 12.0, 12.0)
     quadrature: int = 3
     overlap_tolerance_D: float = 0.02
@@ -232,7 +233,7 @@ class RenderParams:
     dtype: str = "float32"
     saturation_adu: float | None = None
     seed: int = 0
-    jump_threshold_D: float = 0.25
+    jump_threshold_D: float = JUMP_D
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -831,7 +832,7 @@ def _find_key(d, names):
     return None
 
 
-def load_positions(source, *, diameter_um: float = 600.0) -> PositionSource:
+def load_positions(source, *, diameter_um: float = DIAMETER_UM) -> PositionSource:
     """Open bead positions: a simulation run directory, a parquet/CSV table or a DataFrame.
 
     Parameters

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import JUMP_D, SIM_JUMP_COLUMNS
 from tapjump.files import atomic_path, atomic_write_text
 from tapjump.errors import ParameterError, SequenceError
 
@@ -41,8 +42,7 @@ from .tap import SimConfig, State, do_tap, initial_packing, tap0_row
 
 __all__ = ["simulate", "load_run", "Run", "MODEL_CHOICES", "software_version"]
 
-JUMP_COLUMNS = ["tap", "sphere", "x_before", "y_before", "z_before", "x_after", "y_after",
-                "z_after", "d_D", "dz_D"]
+JUMP_COLUMNS = SIM_JUMP_COLUMNS
 
 #: Written to run.json: the reconstruction choices (see tapjump.simulation.simulator.tap's docstring).
 MODEL_CHOICES = {
@@ -352,7 +352,7 @@ class Run:
         from .packing import phi_profile
         return phi_profile(self.positions(frame), self.L, dz=dz)
 
-    def jumps_by_region(self, threshold_D: float = 0.25,
+    def jumps_by_region(self, threshold_D: float = JUMP_D,
                         bins=((1, 250), (251, 1000), (1001, 2000), (2001, 4000), (4001, 7000), (7001, 10000)),
                         surface_R: float = 6.0, top_R: float = 2.0) -> pd.DataFrame:
         """Jumps (net per-tap displacement >= ``threshold_D``, dz < 0) by where they start, per range of taps.

@@ -120,6 +120,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from tapjump.conventions import PHI_COLUMNS, SIM_JUMP_THRESHOLDS_D, layer_index
 from tapjump.errors import ParameterError
 
 from . import _kernels as K
@@ -129,10 +130,7 @@ __all__ = ["SimConfig", "State", "TapResult", "initial_packing", "do_tap", "cell
            "JUMP_THRESHOLDS_D", "inhibition_thresholds"]
 
 #: Jump thresholds (net per-tap displacement with dz < 0), in diameters D.
-JUMP_THRESHOLDS_D = (0.20, 0.25, 0.35)
-#: phi.csv columns fixed by the run-directory contract, in this order (more follow).
-PHI_COLUMNS = ("tap", "phi_bulk", "mean_disp_D", "jumps_020", "jumps_025", "jumps_035", "sweeps",
-               "capped", "min_gap_R")
+JUMP_THRESHOLDS_D = SIM_JUMP_THRESHOLDS_D
 
 
 def _ordered(row: dict) -> dict:
@@ -308,7 +306,8 @@ def initial_packing(cfg: SimConfig) -> tuple[State, dict]:
 
 
 def _layers(z: np.ndarray, thickness: float) -> np.ndarray:
-    return np.maximum(((z - 1.0) / thickness).astype(np.int64), 0)
+    """Inhibition layer of each height (R): layers of ``thickness`` from the floor contact z = R = 1."""
+    return np.maximum(layer_index(z, 1.0, thickness), 0)
 
 
 def inhibition_thresholds(cfg: SimConfig, state: State) -> np.ndarray:

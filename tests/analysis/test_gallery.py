@@ -8,7 +8,7 @@ from analysis_helpers import D, table
 
 import tapjump.acquisition as aq
 from tapjump.analysis import gallery as gal
-from tapjump.analysis.jumpstats import find_jumps
+from tapjump.analysis.jumpstats import threshold_jumps
 from tapjump.tracking.refine import model_image
 
 VOX = (24.0, 24.0, 24.0)
@@ -37,7 +37,7 @@ def scene(tmp_path_factory):
 
 def test_the_slices_show_the_bead_in_the_hole_it_fell_into(scene):
     seq, pos = scene
-    cat, _ = find_jumps(pos, diameter_um=D)
+    cat, _ = threshold_jumps(pos, diameter_um=D)
     assert len(cat) == 1
     j = cat.iloc[0]
     new = (j.x_um, j.y_um)
@@ -59,7 +59,7 @@ def test_the_slices_show_the_bead_in_the_hole_it_fell_into(scene):
 
 def test_gallery_writes_one_png_per_jump_and_a_contact_sheet(scene, tmp_path):
     seq, pos = scene
-    cat, _ = find_jumps(pos, diameter_um=D)
+    cat, _ = threshold_jumps(pos, diameter_um=D)
     res = gal.gallery(cat, pos, tmp_path / "g", seq=seq, diameter_um=D, taps_around=2)
     assert list(res["png"]) == ["jump_t000002_p3.png"] and res.attrs["contact_sheet"] == "contact_sheet.png"
     big = (tmp_path / "g" / "jump_t000002_p3.png").stat().st_size
@@ -82,7 +82,7 @@ def test_single_section_sequences_get_one_row_of_slices(tmp_path):
     xyz = np.array([[[500.0, 500.0, 300.0], [1100.0, 1100.0, 400.0]]] * 3)
     xyz[2, 0] += [200.0, 0.0, -100.0]
     pos = table(xyz)
-    cat, _ = find_jumps(pos, diameter_um=D)
+    cat, _ = threshold_jumps(pos, diameter_um=D)
     crop, ext, zs = gal.crop_slice(seq, seq.tap(2), 123.0, (700.0, 500.0), 1.6 * D)
     assert zs == 300.0 and crop[int((500 - ext[3]) / 24), int((700 - ext[0]) / 24)] == 100
     res = gal.gallery(cat, pos, tmp_path / "g", seq=seq, diameter_um=D)

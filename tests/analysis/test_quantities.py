@@ -102,13 +102,13 @@ def test_van_hove_gaussian_fit_and_windows():
     assert (h["density"] * (h["hi_um"] - h["lo_um"])).sum() == pytest.approx(1.0, abs=0.01)
 
 
-def test_find_jumps_counts_planted_jumps_and_reports_ambiguous():
+def test_threshold_jumps_counts_planted_jumps_and_reports_ambiguous():
     xyz = random_walk(n=300, taps=10, sigma_um=1.0, seed=5)
     xyz[4:, 7, 2] -= 0.4 * D          # a jump of 0.4 D down at tap 4
     xyz[6:, 9, 0] += 0.3 * D          # 0.3 D sideways at tap 6
     xyz[8:, 11, 1] += 0.2 * D         # ambiguous
     pos = table(xyz)
-    cat, amb = jumpstats.find_jumps(pos, diameter_um=D)
+    cat, amb = jumpstats.threshold_jumps(pos, diameter_um=D)
     assert list(zip(cat.tap, cat.particle)) == [(4, 7), (6, 9)]
     assert bool(cat.downward.iloc[0]) and not bool(cat.downward.iloc[1])
     assert cat["z_before_um"].iloc[0] - cat["z_um"].iloc[0] == pytest.approx(0.4 * D, abs=10)

@@ -103,8 +103,8 @@ def test_alpha2_matches_truth_within_sampling_error(pair):
 
 def test_jump_counts_match_truth_within_sampling_error(pair):
     trk, tru, found, truth = pair
-    ja, _ = jumpstats.find_jumps(found, diameter_um=D)
-    jb, _ = jumpstats.find_jumps(truth, diameter_um=D)
+    ja, _ = jumpstats.threshold_jumps(found, diameter_um=D)
+    jb, _ = jumpstats.threshold_jumps(truth, diameter_um=D)
     assert len(jb) >= 3                              # the test has jumps to count
     assert abs(len(ja) - len(jb)) <= np.sqrt(len(jb))
     # the tracker's own catalogue against the true jumps it is scored on (tapjump.validation.score: at least half
@@ -215,8 +215,8 @@ def test_msd_exponent_jump_lengths_directions_and_rate_against_gamma_match_truth
     fa = msd.fit_exponent(msd.msd(found, diameter_um=D, drift="layer"), [(1, 8)]).iloc[0]
     fb = msd.fit_exponent(msd.msd(truth, diameter_um=D, drift="layer"), [(1, 8)]).iloc[0]
     assert abs(fa["alpha"] - fb["alpha"]) < 0.02 < fb["alpha_err"]        # far inside the fit's own error
-    ja, _ = jumpstats.find_jumps(found, diameter_um=D)
-    jb, _ = jumpstats.find_jumps(truth, diameter_um=D)
+    ja, _ = jumpstats.threshold_jumps(found, diameter_um=D)
+    jb, _ = jumpstats.threshold_jumps(truth, diameter_um=D)
     m = ja.merge(jb, on=["tap", "particle"], suffixes=("_trk", "_true"))
     assert len(m) == len(jb)
     vis = truth.set_index(["tap", "particle"])["visible"].reindex(pd.MultiIndex.from_frame(m[["tap", "particle"]]))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from tapjump.tracking.jumps import find_jumps
+from tapjump.tracking.jumps import catalogue_jumps
 
 D = 600.0
 
@@ -36,7 +36,7 @@ def test_a_drop_of_a_third_of_a_bead_in_a_flowing_layer_is_a_jump():
     big, medium = top[7], top[12]
     after[big] = before[big] + np.array([0.1, 0.05, -0.33]) * D     # 0.35 D: a jump by the shared definition
     after[medium] = before[medium] + np.array([0.0, 0.1, -0.16]) * D  # 0.19 D: ~1.5x its layer's mean
-    cat, reason = find_jumps(_table(before, after), diameter_um=D)
+    cat, reason = catalogue_jumps(_table(before, after), diameter_um=D)
     assert reason == ""
     assert set(cat.particle) == {big}
     row = cat.iloc[0]
@@ -48,6 +48,6 @@ def test_a_small_jump_in_a_quiet_layer_is_caught_by_the_relative_criterion():
     before, after, top = _two_layers(rng)
     quiet = 6
     after[quiet] = before[quiet] + np.array([0.0, 0.12, -0.15]) * D   # 0.19 D: below 0.25 D, ~60x its layer
-    cat, _ = find_jumps(_table(before, after), diameter_um=D, cage_min_change=0)
+    cat, _ = catalogue_jumps(_table(before, after), diameter_um=D, cage_min_change=0)
     assert quiet in set(cat.particle)
     assert set(cat.particle) <= {quiet}  # the flowing layer's 0.08-0.16 D moves are not jumps

@@ -45,6 +45,8 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tapjump.conventions import DIAMETER_UM
+
 __all__ = ["StressConfig", "Case", "CASES", "cases", "run_case", "run_sweep", "write_outputs", "add_arguments",
            "run", "STATUSES"]
 
@@ -66,7 +68,7 @@ class StressConfig:
         The reduced sweep (CI): fewer values per axis, small simulator runs.
     accuracy_tol_D : float
         Largest 3D centre RMSE, in bead diameters, still counted accurate
-        (DESIGN.md: per-tap errors must stay well below 0.001 D to see the cage).
+        (docs/tracking.md: per-tap errors must stay well below 0.001 D to see the cage).
     min_recall : float
         Smallest recall (and precision) still counted accurate.
     long_run_taps : int
@@ -107,7 +109,7 @@ class Case:
 
 
 # ============================================================================ scenes
-D_UM = 600.0
+D_UM = DIAMETER_UM
 R_UM = 300.0
 
 

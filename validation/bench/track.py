@@ -44,6 +44,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from tapjump.conventions import DIAMETER_UM
 from tapjump.tracking.config import FAST as _FAST
 
 __all__ = ["BenchTrackConfig", "SCENES", "SETTINGS", "trackpy_baseline", "run_tracker", "render_scene",
@@ -405,7 +406,7 @@ def tracker_config(setting: str, render_params):
 def _score_row(positions, truth, seq, params, jumps=None) -> dict:
     from tapjump.validation.score import score
 
-    D = seq.diameter_um or 600.0
+    D = seq.diameter_um or DIAMETER_UM
     sc = score(positions, truth, diameter_um=D, voxel_um=seq.voxel_um, origin_um=seq.origin_um, jumps=jumps,
                render_params=params)
     t = sc.table.set_index("metric")["value"]
@@ -471,7 +472,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
 
 def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
     firsts, laters, links = [], [], []
-    D = seq.diameter_um or 600.0
+    D = seq.diameter_um or DIAMETER_UM
     for _ in range(cfg.repeats):
         pos, secs, link_s = trackpy_baseline(seq, diameter_um=D, variant=variant,
                                              mass_percentile=cfg.mass_percentile, search_range_D=cfg.search_range_D)

@@ -36,13 +36,13 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import JUMP_D
 from tapjump.files import atomic_path
 
 __all__ = ["analyse_run", "trajectory_bead", "ANALYSIS_VERSION"]
 
 #: Bumped whenever what :func:`analyse_run` computes changes (invalidates the caches).
 ANALYSIS_VERSION = 2
-JUMP_D = 0.25
 
 
 def trajectory_bead(run, max_tap: int) -> dict | None:

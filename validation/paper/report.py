@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.conventions import DIAMETER_UM
 from tapjump.files import atomic_path, atomic_write_text
 
 from tapjump.validation.paper.run import MODES, PaperConfig, difference_se, mean_se, run_dir, run_status, verdict
@@ -734,7 +735,7 @@ def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings,
         sc = seg["score"]
         L.append(f"Imaged segment: {seg['run']}, images after taps {seg['taps'][0]}-{seg['taps'][-1]} around the "
                  f"jump of sphere {seg['jump']['sphere']} at tap {seg['jump']['tap']} ({seg['jump']['d_D']:.2f} D), "
-                 f"`{seg['preset']}` preset in a {seg['container_diameter_um'] / 600.0:g} D container, slab "
+                 f"`{seg['preset']}` preset in a {seg['container_diameter_um'] / DIAMETER_UM:g} D container, slab "
                  f"{cfg.render_height_D:g} D tall: {seg['n_beads']} beads per image in the truth, "
                  f"{seg['n_tracked']} tracked. The tracker was given the renderer's PSF. "
                  f"Tracker histogram: fitted sigma {_g(tf['sigma'])} D, s {_g(tf['std'])} D over {tf['n']} "

@@ -1,7 +1,8 @@
 """The paper's results in one command: ``tapjump paper``.
 
-Reproduces the simulation part of Ribiere et al. (figs. 2-5 of the PRL in
-``../shared/paper/``) with tapjump's own simulator, renderer and tracker:
+Reproduces the simulation part of Ribiere, Richard, Delannay, Bideau, Toiya and
+Losert, "Effect of rare events on out of equilibrium relaxation" (PRL; figs. 2-5)
+with tapjump's own simulator, renderer and tracker:
 
 1. **Simulations** (:func:`run_simulations`): the tapping model with and
    without jump inhibition (eps = 0.05, N = 4096, 10^4 taps), ``seeds`` runs
