@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from dataclasses import dataclass
 
+from tapjump.config import Config
 from tapjump.conventions import AMBIGUOUS_D, JUMP_D, LAYER_D
 from tapjump.errors import ParameterError
 
@@ -14,7 +13,7 @@ __all__ = ["AnalysisConfig"]
 
 
 @dataclass(frozen=True)
-class AnalysisConfig:
+class AnalysisConfig(Config):
     """Parameters of :func:`tapjump.analysis.analyze` (lengths in D = bead diameter unless named ``_um``).
 
     Attributes
@@ -63,6 +62,10 @@ class AnalysisConfig:
     seed : int
         Seed of the bootstrap.
     """
+
+    _what = "analysis parameters"
+    _tuple_fields = ("fit_ranges",)
+
 
     diameter_um: float | None = None
     layer_D: float = LAYER_D
@@ -121,25 +124,3 @@ class AnalysisConfig:
             raise ParameterError(f"fit_ranges={self.fit_ranges!r}: each range needs 1 <= lo < hi taps")
         object.__setattr__(self, "fit_ranges", ranges)
 
-    def replace(self, **changes) -> "AnalysisConfig":
-        """A copy with some fields changed (validated again)."""
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        """Plain-JSON dictionary of every field."""
-        d = dataclasses.asdict(self)
-        d["fit_ranges"] = [list(r) for r in self.fit_ranges]
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "AnalysisConfig":
-        """Build from :meth:`to_dict` output, refusing unknown keys."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ParameterError(f"unknown analysis parameters {sorted(unknown)}; valid ones are {sorted(known)}")
-        return cls(**d)
-
-    def to_json(self) -> str:
-        """JSON text of :meth:`to_dict`."""
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)

@@ -45,7 +45,9 @@ class Config:
     * ``_schema``: a tag written into saved JSON and ignored on reading;
     * ``_ignore_unknown``: accept and drop unknown keys (configs of old outputs);
 
-    and override :meth:`validate`, which :meth:`replace` and :meth:`from_dict` call.
+    and override :meth:`validate`, which :meth:`replace` and :meth:`from_dict` call,
+    ``_coerce`` (JSON values into field values) and ``_upgrade`` (fill in what a
+    configuration saved by an older version lacks; :meth:`from_dict` only).
     """
 
     _what: ClassVar[str] = "parameters"
@@ -56,6 +58,11 @@ class Config:
     # ------------------------------------------------------------------ hooks
     def validate(self) -> None:
         """Raise :class:`~tapjump.errors.ParameterError` for a value that cannot work."""
+
+    @classmethod
+    def _upgrade(cls, kw: dict) -> dict:
+        """Fill in fields a saved configuration lacks with the values it was made with."""
+        return kw
 
     @classmethod
     def _coerce(cls, kw: dict) -> dict:
@@ -88,7 +95,7 @@ class Config:
         """Build from :meth:`to_dict` output; unknown keys raise :class:`~tapjump.errors.ParameterError`."""
         d = dict(d)
         d.pop("schema", None)
-        obj = cls(**cls._checked(d))
+        obj = cls(**cls._upgrade(cls._checked(d)))
         obj.validate()
         return obj
 

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
 from dataclasses import dataclass
 
+from tapjump.config import Config
 from tapjump.conventions import AMBIGUOUS_D, LAYER_D
 from tapjump.errors import ParameterError
 
@@ -47,7 +46,7 @@ def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_
 
 
 @dataclass(frozen=True)
-class TrackConfig:
+class TrackConfig(Config):
     """Parameters of :func:`tapjump.tracking.track` (lengths in micrometres unless the name says D).
 
     Attributes
@@ -143,6 +142,10 @@ class TrackConfig:
         is not used.
     """
 
+    _what = "tracker parameters"
+    _tuple_fields = ("psf_sigma_um", "fit_bin")
+
+
     diameter_um: float | None = None
     psf_sigma_um: tuple[float, float] | None = None
     n_sweeps: int = 3
@@ -195,28 +198,3 @@ class TrackConfig:
         if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0 or self.settle_sigma < 0:
             raise ParameterError("jump_min_D, memory, cage_min_change and settle_sigma must be >= 0")
 
-    def replace(self, **changes) -> "TrackConfig":
-        return dataclasses.replace(self, **changes)
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        if d["psf_sigma_um"] is not None:
-            d["psf_sigma_um"] = list(d["psf_sigma_um"])
-        d["fit_bin"] = list(d["fit_bin"])
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "TrackConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ParameterError(f"unknown tracker parameters {sorted(unknown)}; valid ones are {sorted(known)}")
-        d = dict(d)
-        if d.get("psf_sigma_um") is not None:
-            d["psf_sigma_um"] = tuple(d["psf_sigma_um"])
-        if d.get("fit_bin") is not None:
-            d["fit_bin"] = tuple(d["fit_bin"])
-        return cls(**d)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)

@@ -21,18 +21,19 @@ configuration).  A finished simulation with the same configuration is reused.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from tapjump.config import Config
+
 __all__ = ["DemoConfig", "run_demo"]
 
 
 @dataclass(frozen=True)
-class DemoConfig:
+class DemoConfig(Config):
     """Parameters of the demo (saved as ``demo.json``).
 
     Attributes
@@ -55,6 +56,8 @@ class DemoConfig:
         Taps imaged after the jump (linking across more than one step).
     """
 
+    _what = "demo parameters"
+
     n: int = 256
     box: float = 16.0
     taps: int = 30
@@ -64,8 +67,6 @@ class DemoConfig:
     container_diameter_um: float = 3000.0
     extra_taps: int = 1
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 def _sim_done(path: Path, cfg) -> bool:

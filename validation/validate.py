@@ -113,7 +113,7 @@ def _read_truth(seqdir: Path):
     if not need <= set(truth.columns):
         raise SequenceError(truth_path, f"lacks the columns {sorted(need - set(truth.columns))}",
                             "re-render the sequence with this version of tapjump")
-    params = RenderParams.from_json(seqdir / "render.json") if (seqdir / "render.json").is_file() else None
+    params = RenderParams.load(seqdir / "render.json") if (seqdir / "render.json").is_file() else None
     return truth, params
 
 

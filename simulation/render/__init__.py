@@ -31,7 +31,6 @@ normal.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
@@ -44,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 from tapjump.conventions import DIAMETER_UM, JUMP_D
+from tapjump.config import Config
 from tapjump.errors import ParameterError, SequenceError
 
 __all__ = [
@@ -115,7 +115,7 @@ def _poisson_tables_cached(m_max: int, scale: int):
 
 # ============================================================================ parameters
 @dataclass
-class RenderParams:
+class RenderParams(Config):
     """Every parameter of the renderer, in physical units (saved with the data).
 
     Parameters
@@ -198,6 +198,10 @@ class RenderParams:
         Displacement between consecutive images counted as a jump in the truth, D.
     """
 
+    _what = "render parameters"
+    _schema = "tapjump.render/1"
+    _tuple_fields = ("voxel_um", "lateral_phase", "container_axis_yx_um")
+
     name: str = "custom"
     diameter_um: float = DIAMETER_UM
     voxel_um: tuple = (24.0, 12.0, 12.0)
@@ -254,60 +258,14 @@ class RenderParams:
             else:
                 raise ParameterError(f"preset {name!r} is unknown: use one of {', '.join(PRESETS)} "
                                      "or the path of a saved parameter JSON file")
-        return cls.from_json(path).replace(**overrides)
+        return cls.load(path).replace(**overrides)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "RenderParams":
-        """Build from a dictionary, refusing unknown keys."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ParameterError(f"render parameters {unknown} are unknown; valid names: {sorted(names)}")
-        kw = dict(d)
-        for key in ("voxel_um", "lateral_phase", "container_axis_yx_um"):
+    def _coerce(cls, kw: dict) -> dict:
+        for key in cls._tuple_fields:
             if kw.get(key) is not None:
                 kw[key] = tuple(float(v) for v in kw[key])
-        p = cls(**kw)
-        p.validate()
-        return p
-
-    @classmethod
-    def from_json(cls, path) -> "RenderParams":
-        """Read a parameter file written by :meth:`to_json`."""
-        try:
-            d = json.loads(Path(path).read_text())
-        except (OSError, ValueError) as exc:
-            raise SequenceError(path, f"cannot read render parameters ({exc})",
-                                "give a JSON file written by RenderParams.to_json or a preset name") from None
-        d.pop("schema", None)
-        return cls.from_dict(d)
-
-    def to_dict(self) -> dict:
-        """JSON-able dictionary of every field."""
-        d = dataclasses.asdict(self)
-        for key in ("voxel_um", "lateral_phase", "container_axis_yx_um"):
-            if d[key] is not None:
-                d[key] = list(d[key])
-        return d
-
-    def to_json(self, path) -> None:
-        """Save every field as JSON (with a schema tag)."""
-        from tapjump.files import atomic_write_text
-
-        atomic_write_text(path, json.dumps({"schema": "tapjump.render/1", **self.to_dict()}, indent=2) + "\n")
-
-    def replace(self, **changes) -> "RenderParams":
-        """Copy with some fields changed (validated)."""
-        names = {f.name for f in dataclasses.fields(self)}
-        unknown = sorted(set(changes) - names)
-        if unknown:
-            raise ParameterError(f"render parameters {unknown} are unknown; valid names: {sorted(names)}")
-        for key in ("voxel_um", "lateral_phase", "container_axis_yx_um"):
-            if changes.get(key) is not None:
-                changes[key] = tuple(float(v) for v in changes[key])
-        p = dataclasses.replace(self, **changes)
-        p.validate()
-        return p
+        return kw
 
     # ------------------------------------------------------------------ checks
     def validate(self) -> None:
@@ -1319,5 +1277,5 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
                        diameter_um=params.diameter_um, container=container, provenance=provenance,
                        format=format, overwrite=True, compression=compression, z_floor_um=params.floor_z_um)
         truth.to_parquet(tmp / "truth.parquet", index=False)
-        params.to_json(tmp / "render.json")
+        params.save(tmp / "render.json")
     return out

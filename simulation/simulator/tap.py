@@ -114,13 +114,13 @@ Measured behaviour of these choices (Dec 2026, the 2-core machine):
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from tapjump.conventions import PHI_COLUMNS, SIM_JUMP_THRESHOLDS_D, layer_index
+from tapjump.config import Config
 from tapjump.errors import ParameterError
 
 from . import _kernels as K
@@ -144,11 +144,17 @@ _MAX_PILE_HEIGHT_R = 600.0
 
 
 @dataclass
-class SimConfig:
+class SimConfig(Config):
     """Every parameter of a simulation run (saved in ``run.json``).
 
-    Lengths in R (sphere radius = 1).
+    Lengths in R (sphere radius = 1).  Reading a saved configuration ignores
+    keys it does not know, and gives fields that older runs did not record the
+    value those runs used (``skin`` 0: cell lists only; ``roll`` constant).
     """
+
+    _what = "simulation parameters"
+    _tuple_fields = ("jump_thresholds_D",)
+    _ignore_unknown = True
 
     n: int = 4096
     taps: int = 10000
@@ -218,20 +224,11 @@ class SimConfig:
         if not (0 < self.inhibit_p_at_R < 1):
             raise ParameterError(f"inhibit_p_at_R = {self.inhibit_p_at_R}: must be in (0, 1)")
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["jump_thresholds_D"] = list(self.jump_thresholds_D)
-        return d
-
     @classmethod
-    def from_dict(cls, d: dict) -> "SimConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        kw = {k: v for k, v in d.items() if k in names}
-        kw.setdefault("skin", 0.0)  # runs written before Verlet lists used the cell list only
-        kw.setdefault("roll", "constant")  # runs written before the option moved at constant speed
-        if "jump_thresholds_D" in kw:
-            kw["jump_thresholds_D"] = tuple(kw["jump_thresholds_D"])
-        return cls(**kw)
+    def _upgrade(cls, kw: dict) -> dict:
+        kw.setdefault("skin", 0.0)         # runs without the key used the cell list only
+        kw.setdefault("roll", "constant")  # runs without the key moved at constant speed
+        return kw
 
 
 class SimulationWarning(UserWarning):

@@ -16,11 +16,13 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from tapjump.config import Config
+
 __all__ = ["BenchReportConfig", "run_all", "build_report", "sim_argv", "render_argv"]
 
 
 @dataclass
-class BenchReportConfig:
+class BenchReportConfig(Config):
     """Parameters of ``tapjump bench`` without a benchmark name (saved in ``bench_report.json``).
 
     Attributes
@@ -32,6 +34,8 @@ class BenchReportConfig:
     minimal : bool
         Tiny sizes (a few seconds per benchmark; for tests), not the quick ones.
     """
+
+    _what = "bench report parameters"
 
     out: str = "bench-report"
     repeats: int = 3

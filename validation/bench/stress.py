@@ -37,7 +37,6 @@ runs a reduced sweep (also the one the tests run, see
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import math
 import time
@@ -45,9 +44,10 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tapjump.config import Config
 from tapjump.conventions import DIAMETER_UM
 
-__all__ = ["StressConfig", "Case", "CASES", "cases", "run_case", "run_sweep", "write_outputs", "add_arguments",
+__all__ = ["StressConfig", "Case", "cases", "run_case", "run_sweep", "write_outputs", "add_arguments",
            "run", "STATUSES"]
 
 #: Status values, from graceful to not.
@@ -59,7 +59,7 @@ COLUMNS = ["group", "case", "param", "value", "status", "rmse_um", "rmse_D", "cr
 
 
 @dataclass
-class StressConfig:
+class StressConfig(Config):
     """Parameters of a stress sweep (saved as ``stress.json`` beside the table).
 
     Attributes
@@ -81,6 +81,8 @@ class StressConfig:
         Seed of the noise and of the jitter of the scenes.
     """
 
+    _what = "stress parameters"
+
     quick: bool = False
     accuracy_tol_D: float = 0.001
     min_recall: float = 0.9
@@ -89,8 +91,6 @@ class StressConfig:
     only: str | None = None
     seed: int = 0
 
-    def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
 
 
 @dataclass

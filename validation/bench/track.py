@@ -41,9 +41,10 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from tapjump.config import Config
 from tapjump.conventions import DIAMETER_UM
 from tapjump.tracking.config import FAST as _FAST
 
@@ -80,7 +81,7 @@ TRACKPY_VARIANTS = ("issue", "tuned")
 
 
 @dataclass
-class BenchTrackConfig:
+class BenchTrackConfig(Config):
     """Parameters of one ``tapjump bench track`` run (saved as ``bench_track.json``).
 
     Attributes
@@ -112,6 +113,8 @@ class BenchTrackConfig:
     seed : int
         Noise seed of the renders.
     """
+
+    _what = "bench track parameters"
 
     out: str = "bench-track"
     scenes: list = field(default_factory=lambda: ["realistic", "lowsnr", "large"])
@@ -147,8 +150,6 @@ class BenchTrackConfig:
         if not self.search_range_D > 0:
             raise ParameterError(f"search_range_D={self.search_range_D!r} must be > 0")
 
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 # ============================================================================ machine
@@ -576,7 +577,7 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
             continue
         seq = open_sequence(sp)
         truth = pd.read_parquet(sp / "truth.parquet")
-        params = RenderParams.from_json(sp / "render.json") if (sp / "render.json").is_file() else None
+        params = RenderParams.load(sp / "render.json") if (sp / "render.json").is_file() else None
         if params is None:
             raise SequenceError(sp, "no render.json", "re-render the sequence with `tapjump render`")
         load0 = _load1()

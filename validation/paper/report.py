@@ -443,13 +443,13 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
                          f"(dz {b['dz_D']:+.2f} D); its mean displacement on the other taps "
                          f"{_g(hist['bead_other_disp'], 2)} D", "agrees (same kind of event)"))
         jt = J["jumps_total"]
-        rows.append((f"About 100 jumps in 10^4 taps for N = 4096", "~100",
+        rows.append(("About 100 jumps in 10^4 taps for N = 4096", "~100",
                      f"{_ms(jt, 0)} per run ({T} taps, N = {cfg.n}, >= 0.25 D with dz < 0); per seed "
                      f"{J['jumps_total_per_seed']}",
                      "agrees (30-300)" if 30 <= jt[0] <= 300 else
                      f"disagrees: {jt[0] / 100:.1f}x the paper's count"))
         jf = J["jumps_early_fraction"]
-        rows.append((f"The great majority of jumps happen in the first 250 taps", "text",
+        rows.append(("The great majority of jumps happen in the first 250 taps", "text",
                      f"{_ms(jf, 2)} of the jumps in taps 1-{E}",
                      "agrees" if math.isfinite(jf[0]) and jf[0] > 0.5 else "disagrees" if math.isfinite(jf[0])
                      else "cannot tell"))
@@ -670,7 +670,7 @@ def _json_default(o):
 def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings, analyses) -> str:
     T = res["T"]
     L = []
-    L.append(f"# tapjump paper: Ribiere et al., simulation results reproduced\n")
+    L.append("# tapjump paper: Ribiere et al., simulation results reproduced\n")
     L.append(f"Generated {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')} by `tapjump paper`"
              f"{' --quick' if cfg.quick else ''}; parameters in `paper.json`, every number in `results.json`.\n")
     L.append(f"Model: N = {cfg.n} spheres on a {cfg.box:g} R x {cfg.box:g} R periodic floor, eps = {cfg.eps}, "

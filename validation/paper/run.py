@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from tapjump.config import Config
 from tapjump.files import atomic_write_text
 from tapjump.errors import ParameterError, SequenceError
 
@@ -55,7 +56,7 @@ MODES = ("jumps", "inhibit")
 
 
 @dataclass
-class PaperConfig:
+class PaperConfig(Config):
     """Every parameter of ``tapjump paper`` (saved as ``DIR/paper.json``).
 
     Parameters
@@ -97,6 +98,10 @@ class PaperConfig:
     quick : bool
         The small CI version (see :meth:`quick_config`).
     """
+
+    _what = "paper parameters"
+    _tuple_fields = ("hist_taps",)
+
 
     n: int = 4096
     box: float = 32.0
@@ -154,21 +159,6 @@ class PaperConfig:
         return SimConfig(n=int(self.n), box=float(self.box), taps=int(self.taps), eps=float(self.eps),
                          seed=int(seed), inhibit_jumps=(mode == "inhibit"))
 
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["hist_taps"] = list(self.hist_taps)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "PaperConfig":
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ParameterError(f"paper config: unknown keys {sorted(unknown)}")
-        kw = dict(d)
-        if "hist_taps" in kw:
-            kw["hist_taps"] = tuple(kw["hist_taps"])
-        return cls(**kw)
 
 
 # ---------------------------------------------------------------------------------------------- statistics

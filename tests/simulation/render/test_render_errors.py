@@ -65,8 +65,8 @@ def test_unknown_preset_and_unreadable_sources(tmp_path):
 def test_presets_round_trip_through_json(tmp_path):
     for name in ("ideal", "realistic", "lowsnr", "section"):
         p = RenderParams.preset(name)
-        p.to_json(tmp_path / f"{name}.json")
-        assert RenderParams.from_json(tmp_path / f"{name}.json") == p
+        p.save(tmp_path / f"{name}.json")
+        assert RenderParams.load(tmp_path / f"{name}.json") == p
         assert RenderParams.preset(str(tmp_path / f"{name}.json")) == p
     r, low = RenderParams.preset("realistic"), RenderParams.preset("lowsnr")
     assert r.voxel_um == (24.0, 12.0, 12.0) and r.psf_sigma_xy_um == 12.0 and r.psf_sigma_z_um == 24.0

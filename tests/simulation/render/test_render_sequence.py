@@ -75,7 +75,7 @@ def test_render_sequence_reads_back_with_truth(tmp_path):
     j = truth[truth["jumped"]]
     assert list(j["tap"]) == [5] and j["d_D"].iloc[0] == pytest.approx(0.4, abs=0.01)
     assert truth[truth["tap"] == 3]["d_D"].isna().all()
-    saved = RenderParams.from_json(out / "render.json")
+    saved = RenderParams.load(out / "render.json")
     assert saved.voxel_um == (48.0, 24.0, 24.0) and saved.container_axis_yx_um is not None
     # origin: first voxel centre, image frame; the truth lies inside the imaged box
     oz, oy, ox = seq.origin_um

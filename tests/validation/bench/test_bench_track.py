@@ -32,7 +32,7 @@ def _scene(report):
     from tapjump.simulation.render import RenderParams
 
     sp = report / "track" / "scenes" / "quick"
-    return open_sequence(sp), pd.read_parquet(sp / "truth.parquet"), RenderParams.from_json(sp / "render.json")
+    return open_sequence(sp), pd.read_parquet(sp / "truth.parquet"), RenderParams.load(sp / "render.json")
 
 
 def _score(positions, seq, truth, params):
