@@ -7,14 +7,13 @@ TIFF (ImageJ hyperstack, OME-TIFF) or a zarr / OME-Zarr store;
 reads the accelerometer trace that gives each tap's intensity Gamma.
 """
 
-from . import taplog
+from tapjump._lazy import lazy_exports
 from tapjump.errors import ParameterError, SequenceError, TapjumpError
-from .io import open_sequence
-from .metadata import Container, SequenceMeta, read_sidecar
-from .sequence import SequenceGapWarning, TapSequence
-from .writers import FORMATS, write_sequence
 
-__all__ = [
-    "open_sequence", "write_sequence", "TapSequence", "SequenceMeta", "Container", "read_sidecar",
-    "FORMATS", "SequenceError", "SequenceGapWarning", "TapjumpError", "ParameterError", "taplog",
-]
+_WHERE = {
+    "open_sequence": "io", "write_sequence": "writers", "FORMATS": "writers", "TapSequence": "sequence",
+    "SequenceGapWarning": "sequence", "SequenceMeta": "metadata", "Container": "metadata",
+    "read_sidecar": "metadata", "taplog": "taplog",
+}
+__all__ = sorted(_WHERE) + ["SequenceError", "TapjumpError", "ParameterError"]
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from tapjump.errors import SequenceError
+
 from .sequence import _Source
 
 TIFF_SUFFIXES = (".tif", ".tiff")
@@ -89,8 +90,8 @@ class TiffInfo:
 def _check_page_header(page, counts, path) -> None:
     """A damaged IFD that still parses: a tag given twice, or uncompressed data of the wrong size.
 
-    (One flipped byte turned a zlib file's Compression tag into a second ImageWidth tag: the plane
-    was then read as uncompressed, 251 bytes of deflate stream for 240 bytes of pixels, silently.)
+    (One flipped byte can turn a zlib file's Compression tag into a second ImageWidth tag: the plane
+    is then read as uncompressed, 251 bytes of deflate stream for 240 bytes of pixels, silently.)
     """
     tags = getattr(page, "tags", None)   # a TiffFrame (later planes of a file) shares its key frame's header
     codes = [t.code for t in tags.values()] if tags is not None else []
@@ -100,7 +101,7 @@ def _check_page_header(page, counts, path) -> None:
                             "re-copy or re-export the file")
     if tags is not None and len(counts):
         # pixel data must not overlap the file header, this IFD or the values its tags point to (a flipped
-        # byte in StripOffsets made a plane read 240 header bytes as pixels)
+        # byte in StripOffsets can make a plane read 240 header bytes as pixels)
         meta = [(0, 8), (int(page.offset), int(page.offset) + 2 + 12 * len(codes) + 4)]
         meta += [(int(t.valueoffset), int(t.valueoffset) + int(t.valuebytecount)) for t in tags.values()
                  if int(t.valuebytecount) > 4]
@@ -128,7 +129,7 @@ def _check_complete(tif, series, path) -> None:
                                 f"bytes but the file has {size}",
                                 "re-copy or re-export the file; a truncated transfer is the usual cause")
         # contiguous data are read from the first plane's offset on: every plane's own offset must agree, and
-        # the first plane's header must be sound (one flipped byte of StripOffsets shifted the whole stack)
+        # the first plane's header must be sound (one flipped byte of StripOffsets shifts the whole stack)
         pages = [p for p in series.pages if p is not None]
         if len(pages) == 1 and n_pages > 1 and series.nbytes == n_pages * int(pages[0].nbytes):
             pages = [tif.pages[k] for k in range(n_pages)]   # an ImageJ stack: one series page, one IFD per plane

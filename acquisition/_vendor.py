@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from tapjump.errors import SequenceError
+
 from .metadata import SequenceMeta
 from .sequence import TapSequence, _Source, report_gaps
 

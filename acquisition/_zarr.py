@@ -7,8 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ._tiff import normalise_axes, unit_factor
 from tapjump.errors import SequenceError
+
+from ._tiff import normalise_axes, unit_factor
 from .sequence import _Source
 
 _NGFF_UNITS = {"micrometer": 1.0, "nanometer": 1e-3, "millimeter": 1e3, "centimeter": 1e4, "meter": 1e6}

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import _tiff, _zarr
 from tapjump.errors import SequenceError
-from .metadata import SIDECAR_NAME, SequenceMeta, read_sidecar
+
+from . import _tiff, _zarr
+from ._vendor import open_vendor
+from .metadata import SIDECAR_NAME, Container, SequenceMeta, read_sidecar
 from .sequence import TapSequence, report_gaps
 
 __all__ = ["open_sequence"]
@@ -111,7 +113,6 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
         ax, shape = info.axes, info.shape
         n_c = shape[ax.index("C")] if "C" in ax else 1
     elif path.suffix.lower() in (".lif", ".czi"):
-        from ._vendor import open_vendor
 
         return open_vendor(path, voxel_um=voxel_um, diameter_um=diameter_um, channel=channel, side=side)
     else:
@@ -191,7 +192,6 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
                                 "give one tap intensity per image (null where unknown)")
     container = side.get("container")
     if container is None and extra.get("container"):
-        from .metadata import Container
 
         container = Container.from_dict(extra["container"], path)
     z_dir = side.get("z_direction", extra.get("z_direction", "up"))

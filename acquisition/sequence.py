@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from tapjump.errors import SequenceError
+
 from .metadata import SequenceMeta
 
 __all__ = ["TapSequence", "SequenceGapWarning"]

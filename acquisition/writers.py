@@ -15,8 +15,9 @@ from typing import Iterable
 
 import numpy as np
 
-from tapjump.files import atomic_path
 from tapjump.errors import SequenceError
+from tapjump.files import atomic_path
+
 from .metadata import SIDECAR_NAME, Container, write_sidecar
 
 __all__ = ["write_sequence", "FORMATS"]

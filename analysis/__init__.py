@@ -9,14 +9,9 @@ figures (PNG) and one report (``report.md``) into ``DIR/analysis/``.  Modules:
 :mod:`~tapjump.analysis.view`.
 """
 
-__all__ = ["AnalysisConfig", "analyze", "load_experiment", "trajectories", "layer_data"]
+from tapjump._lazy import lazy_exports
 
 _WHERE = {"AnalysisConfig": "config", "analyze": "report", "load_experiment": "io", "trajectories": "io",
           "layer_data": "view"}
-
-
-def __getattr__(name):
-    if name in _WHERE:
-        import importlib
-        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+__all__ = sorted(_WHERE)
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

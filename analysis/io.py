@@ -177,17 +177,17 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
         z_floor = (meta.get("scene") or {}).get("z_floor_um")
         kind = "tracked"
     elif (path / "positions.zarr").exists():
-        from tapjump.simulation.render import load_positions
+        from tapjump.simulation.simulator.run import load_run  # numba and zarr only for simulation runs
 
         D = float(diameter_um or DIAMETER_UM)
-        src = load_positions(path, diameter_um=D)
+        run = load_run(path, strict=False)
         rows = []
-        for t in src.taps:
-            ids, xyz, r = src.frame(int(t))
+        for f, t in enumerate(run.taps):
+            ids, xyz, r = run.frame_um(f, D)
             rows.append(pd.DataFrame({"tap": np.full(len(ids), int(t), np.int64), "particle": ids,
                                       "x_um": xyz[:, 0], "y_um": xyz[:, 1], "z_um": xyz[:, 2], "r_um": r}))
         pos = pd.concat(rows, ignore_index=True)
-        meta = src.meta
+        meta = run.meta
         z_floor = 0.0
         kind = "simulation"
     elif (path / "truth.parquet").is_file():

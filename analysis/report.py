@@ -38,8 +38,10 @@ import pandas as pd
 
 from tapjump.errors import ParameterError, SequenceError
 
-from . import jumpstats, msd as msdmod, plots, vanhove, voronoi
+from . import jumpstats, plots, vanhove, voronoi
+from . import msd as msdmod
 from .config import AnalysisConfig
+from .gallery import gallery as draw_gallery
 from .io import Experiment, load_experiment, trajectories
 
 __all__ = ["analyze", "AnalysisResult"]
@@ -439,7 +441,6 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
         figures += ["msd.png", "vanhove.png", "jumps.png", "voronoi.png"]
         gal = None
         if gallery and len(tables["jumps"]):
-            from .gallery import gallery as draw_gallery
             gal = draw_gallery(tables["jumps"], exp.positions, tmp / "gallery", seq=seq, diameter_um=D,
                                taps_around=cfg.gallery_taps, max_jumps=cfg.gallery_max, progress=progress)
             tables["gallery"] = gal

@@ -15,6 +15,8 @@ import pandas as pd
 from tapjump.conventions import DIAMETER_UM
 from tapjump.errors import ParameterError
 
+from .io import load_experiment
+
 __all__ = ["layer_data", "view", "NAPARI_MISSING"]
 
 NAPARI_MISSING = ("`tapjump view` needs napari, which is not installed. Fix: pip install -e '.[view]' "
@@ -101,7 +103,6 @@ def view(path, *, sequence=None) -> None:
         raise ParameterError(NAPARI_MISSING) from None
     from tapjump.acquisition import open_sequence
 
-    from .io import load_experiment
 
     exp = load_experiment(path, sequence=sequence)
     seq = open_sequence(exp.sequence_path) if exp.sequence_path is not None else None

@@ -6,18 +6,11 @@
   stacks with exact ground truth.
 """
 
-# Exports are lazy so that ``import tapjump.simulation`` (and the CLI) stays light: numba,
-# numpy and zarr load only when one of these names is first used.
-__all__ = ["SimConfig", "simulate", "load_run", "Run", "random_walk", "random_walk_from_run",
-           "run_sweep", "redeposit"]
+from tapjump._lazy import lazy_exports
 
 _WHERE = {"SimConfig": "simulator.tap", "redeposit": "simulator.tap", "simulate": "simulator.run",
           "load_run": "simulator.run", "Run": "simulator.run", "random_walk": "simulator.randomwalk",
-          "random_walk_from_run": "simulator.randomwalk", "run_sweep": "simulator.sweep"}
-
-
-def __getattr__(name):
-    if name in _WHERE:
-        import importlib
-        return getattr(importlib.import_module(f"{__name__}.{_WHERE[name]}"), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+          "random_walk_from_run": "simulator.randomwalk", "run_sweep": "simulator.sweep",
+          "RenderParams": "render.params", "render_sequence": "render.writer", "load_positions": "render.sources"}
+__all__ = sorted(_WHERE)
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

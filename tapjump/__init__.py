@@ -14,7 +14,8 @@ The core modules here are shared by all of them: :mod:`tapjump.errors`,
 column lists) and :mod:`tapjump.cli` (the ``tapjump`` command).
 """
 
-from importlib.metadata import PackageNotFoundError, version as _version
+from importlib.metadata import PackageNotFoundError
+from importlib.metadata import version as _version
 
 try:
     __version__ = _version("tapjump")

@@ -8,7 +8,10 @@ seeds), :mod:`~tapjump.tracking.height` (height from apparent radius),
 :mod:`~tapjump.tracking.pipeline` (:func:`track`, resumable, parallel over blocks of taps).
 """
 
-from .config import AccuracyWarning, TrackConfig
-from .pipeline import POSITION_COLUMNS, TrackResult, rerun_jumps, track
+from tapjump._lazy import lazy_exports
+from tapjump.conventions import POSITION_COLUMNS
 
-__all__ = ["track", "TrackConfig", "AccuracyWarning", "TrackResult", "rerun_jumps", "POSITION_COLUMNS"]
+_WHERE = {"track": "pipeline", "TrackResult": "pipeline", "rerun_jumps": "pipeline", "TrackConfig": "config",
+          "AccuracyWarning": "config"}
+__all__ = sorted(_WHERE) + ["POSITION_COLUMNS"]
+__getattr__, __dir__ = lazy_exports(__name__, _WHERE)

@@ -10,19 +10,27 @@ from tapjump.conventions import AMBIGUOUS_D, LAYER_D
 from tapjump.errors import ParameterError
 
 
+
+def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0) -> tuple[int, int, int]:
+    """Block sizes (z, y, x) in voxels for :func:`fit_grid`: blocks of at most ``block_R`` bead radii per axis.
+
+    R/6 gives (2, 4, 4) for 600 µm beads on 24 x 12 x 12 µm voxels and (1, 2, 2)
+    on 48 x 24 x 24 µm voxels; (1, 1, 1) where the voxels are already that coarse.
+    """
+    return tuple(int(max(1, math.floor(block_R * float(radius_um) / float(v) + 1e-9))) for v in voxel_um)
+
+
 class AccuracyWarning(UserWarning):
     """The tracker ran, but the scene limits its accuracy (coarse voxels, wide PSF, noise, saturation)."""
 
-__all__ = ["TrackConfig", "FAST", "preset_changes"]
+__all__ = ["TrackConfig", "FAST", "preset_changes", "auto_fit_bin"]
 
 #: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
-#: (``"auto"``: :func:`tapjump.tracking.refine.auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
+#: (``"auto"``: :func:`auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
 #: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation (psf given):
 #: centre RMSE 0.00020/0.00020/0.00029 D (defaults 0.00011/0.00010/0.00013) in 9.8 s of tracking.  Settling sweeps
-#: (``settle_sigma`` 1) give 0.00015/0.00015/0.00014 D and calibrated z sigmas (0.99-1.03 of the errors per sigma
-#: quartile, against up to 3x too small) in 12.3 s, but cost the bench's warm taps 6-43 % (0.09 -> 0.13 s on the
-#: realistic window; with the PSF given 0.15 s, 4.9x trackpy's speed, under the 5x promised), so the preset leaves
-#: them off.
+#: (``settle_sigma`` 1) give 0.00015/0.00015/0.00014 D and calibrated z sigmas in 12.3 s but cost the bench's warm
+#: taps 6-43 %, so the preset leaves them off (figures: docs/tracking.md, "The --fast preset").
 FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
 
 
@@ -30,14 +38,13 @@ def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_
     """TrackConfig fields for the ``--fast`` / ``--fit-bin`` options of a sequence with this bead radius and grid.
 
     ``fast`` takes :data:`FAST`; ``fit_bin`` (three ints or ``"auto"``: blocks of
-    at most R/6, :func:`tapjump.tracking.refine.auto_fit_bin`) overrides its blocks;
+    at most R/6, :func:`auto_fit_bin`) overrides its blocks;
     neither gives ``{}`` (the defaults).
     """
     changes = dict(FAST) if fast else {}
     if fit_bin is not None:
         changes["fit_bin"] = fit_bin
     if changes.get("fit_bin") == "auto":
-        from .refine import auto_fit_bin
 
         changes["fit_bin"] = auto_fit_bin(radius_um, voxel_um)
     if "fit_bin" in changes:
@@ -63,9 +70,9 @@ class TrackConfig(Config):
         Start each tap from the previous tap's positions and re-detect only
         where the image disagrees with the prediction.
     warm_sweeps : int
-        Refinement sweeps on a warm tap (2: after one sweep every bead was fitted
+        Refinement sweeps on a warm tap (2: with one sweep every bead is fitted
         against its neighbours' previous-tap positions, and the warm taps' errors
-        were 1.5-5x the cold tap's, growing with the cage motion; a second sweep
+        are 1.5-5x the cold tap's, growing with the cage motion; a second sweep
         brings them back to the cold level for ~40 % more warm time).
     lost_chi : float
         A warm fit whose residual RMS exceeds ``lost_chi`` times its reference (its
@@ -80,8 +87,8 @@ class TrackConfig(Config):
     search_range_D : float
         Linking search range in bead diameters.  Hard spheres touch at 1 D, so
         below 1 D no neighbour of a bead can be a candidate for it, and jumps up
-        to the range keep their identity (0.6 D lost the 0.6-0.86 D jumps of a
-        realistic scene: they came out as a lost and a new bead).
+        to the range keep their identity (at 0.6 D the 0.6-0.86 D jumps of a
+        realistic scene come out as a lost and a new bead).
     jump_search_D : float
         Trajectories broken by a jump longer than ``search_range_D`` (one ends
         inside the volume, another starts inside it on the next tap, both away
@@ -97,7 +104,7 @@ class TrackConfig(Config):
         A jump moves more than ``jump_ratio`` times its layer's mean displacement ...
     jump_min_D : float
         ... and more than this absolute floor, in D (default 0.15 D: where
-        the ambiguous band starts, :data:`tapjump.conventions.AMBIGUOUS_D`; 0.1 D catalogued real 0.12-0.135 D
+        the ambiguous band starts, :data:`tapjump.conventions.AMBIGUOUS_D`; 0.1 D catalogues real 0.12-0.135 D
         moves that the shared definition calls no jump).
     cage_min_change : int
         Neighbours lost plus gained (Delaunay) for the cage test to count as broken.
@@ -114,11 +121,11 @@ class TrackConfig(Config):
         neighbours, up to ``max_sweeps`` sweeps in all (also in a warm tap's
         refits of suspicious beads and of new beads with their neighbours).  Jacobi sweeps contract
         slowly where neighbours moved far: on a tap whose surface layers flowed
-        by 0.05-0.1 D, errors were 1.7 um after two sweeps and 0.21 um after six.
-        ``settle_sigma`` 1 (default; was 0.2) gave the same 22-tap validation
-        on the ``realistic`` preset (RMSE 0.00011/0.00010/0.00013 D, error/sigma
+        by 0.05-0.1 D, errors are 1.7 um after two sweeps and 0.21 um after six.
+        Default 1: ``settle_sigma`` 1 gives the same 22-tap validation on the
+        ``realistic`` preset as 0.2 (RMSE 0.00011/0.00010/0.00013 D, error/sigma
         spread 1.05-1.17 per quartile) with a warm-tap median of 5.2 s
-        instead of 8.5 s.
+        against 8.5 s.
     stride : int
         The 3D refinement (and the PSF fit) uses every ``stride``-th row and
         column of the image: about ``stride**2`` times fewer voxels, centre

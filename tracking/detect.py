@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage as ndi
 
+from . import _kernels as K
+
 __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads",
            "bin_factors", "block_mean", "block_normalised"]
 
@@ -67,7 +69,6 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     img = image[None] if image.ndim == 2 else image
     b = int(max(1, block))
     if b > 1 and min(img.shape[1:]) >= 4 * b:
-        from . import _kernels as K
 
         ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
         if means is None:
@@ -112,7 +113,6 @@ def tap_blocks(image, *, radius_um: float, voxel_um, inside=None):
         Per-slice means of whole b x b pixel blocks, b = ``level_block`` (None
         where the levels are taken on single pixels).
     """
-    from . import _kernels as K
 
     img = np.asarray(image)
     f = bin_factors(radius_um, voxel_um)
@@ -137,7 +137,6 @@ def level_block(radius_um: float, voxel_um) -> int:
 
 def normalise(image, levels: Levels) -> np.ndarray:
     """``(I - dark) / (fluid - dark)`` per slice, float32 (fluid ~ 1, beads ~ 0)."""
-    from . import _kernels as K
 
     img = image[None] if image.ndim == 2 else image
     out = np.empty(img.shape, np.float32)
@@ -148,7 +147,6 @@ def normalise(image, levels: Levels) -> np.ndarray:
 
 def block_normalised(image, levels: Levels, factors) -> np.ndarray:
     """``block_mean(normalise(image, levels), factors)`` in one pass, without the full-resolution copy."""
-    from . import _kernels as K
 
     img = image[None] if image.ndim == 2 else image
     f = (1,) * (3 - len(factors)) + tuple(int(v) for v in factors)[-3:]
@@ -327,7 +325,6 @@ def block_mean(arr, factors):
     if all(b == 1 for b in f):
         return a
     if a.ndim == 3 and a.dtype.kind in "fiu":
-        from . import _kernels as K
 
         out = np.empty(tuple(-(-n // b) for n, b in zip(a.shape, f)), np.float32)
         K.block_mean_norm(_kernel_input(a), f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
@@ -348,7 +345,6 @@ def distance_transform(mask, sampling) -> np.ndarray:
     against it), from a parallel numba kernel: 0.29 s instead of 1.8 s on a
     240 x 167 x 167 mask (2 cores).  A mask with no False voxel is left to scipy.
     """
-    from . import _kernels as K
 
     m = np.asarray(mask, bool)
     if m.ndim not in (2, 3) or m.all():

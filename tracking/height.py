@@ -20,6 +20,9 @@ import math
 
 import numpy as np
 
+from . import _kernels as K
+from .refine import neighbour_lists
+
 __all__ = ["fit_height", "stack_heights"]
 
 
@@ -81,8 +84,6 @@ def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um:
     n_slices : ndarray (N,) of int
         Slices that entered each fit.
     """
-    from . import _kernels as K
-    from .refine import neighbour_lists
 
     seeds = np.ascontiguousarray(np.asarray(seeds_um, float).reshape(-1, 3))
     n, nz = len(seeds), norm.shape[0]

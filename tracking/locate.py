@@ -11,15 +11,29 @@ matter the model does not explain.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
+from . import _kernels as K
 from .config import AccuracyWarning, TrackConfig
-from .detect import Container, find_container, find_floor, fluid_levels, level_block, normalise, seed_beads
+from .detect import (
+    Container,
+    Levels,
+    bin_factors,
+    block_mean,
+    block_normalised,
+    find_container,
+    find_floor,
+    fluid_levels,
+    level_block,
+    normalise,
+    seed_beads,
+)
 from .height import stack_heights
-from .refine import effective_sigmas, fit_grid, model_image, refine_stack
+from .refine import RefineResult, effective_sigmas, fit_grid, image_noise, model_image, refine_stack, wall_darkness
 
 __all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "accuracy_warnings", "BEAD_COLUMNS"]
 
@@ -228,6 +242,9 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
                  scene: SceneInfo | None = None, levels=None, coarse=None, slice_means=None) -> TapResult:
     """Find and refine every bead of one (Z, Y, X) stack.
 
+    A tap without previous beads (or with ``config.warm_start`` off) is *cold*
+    (:func:`_locate_cold`); otherwise it is *warm* (:func:`_locate_warm`).
+
     Parameters
     ----------
     image : ndarray (Z, Y, X)
@@ -255,207 +272,259 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     -------
     TapResult
     """
-    import time
-
-    clock = [time.perf_counter()]
-    timings: dict = {}
-
-    def lap(name):
-        now = time.perf_counter()
-        timings[name] = timings.get(name, 0.0) + now - clock[0]
-        clock[0] = now
-
     img = np.asarray(image)
     if img.ndim != 3:
         raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tapjump.tracking.section")
-    lo, hi = _grid(img.shape, origin_um, voxel_um)
     cold = prev is None or not config.warm_start or len(prev) == 0
-    if scene is None:
-        scene = SceneInfo()
-        scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
-    inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
-              if scene.container is not None else None)
-    lv = fluid_levels(img, inside=inside, block=level_block(radius_um, voxel_um)) if levels is None else levels
-    # a warm tap needs the normalised image only on block means (the search for unexplained darkness) and
-    # around new beads: the full-resolution copy is made only when it is needed
-    norm = normalise(img, lv) if cold else None
-    if scene.noise is None:
-        from .refine import image_noise
+    tap = _TapContext.prepare(img, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um, config=config,
+                              scene=scene, levels=levels, slice_means=slice_means, cold=cold)
+    return _locate_cold(tap) if cold else _locate_warm(tap, prev, coarse)
 
-        scene.noise = image_noise(img, lv.dark)
-    lap("normalise")
-    if scene.z_floor_um is None and not scene.floor_searched:
-        scene.z_floor_um = find_floor(norm if norm is not None else normalise(img, lv), inside, voxel_um=voxel_um,
-                                      origin_um=origin_um)
-        scene.floor_searched = True
-    psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
-    wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
-    sxy0, sz0 = effective_sigmas(psf or (voxel_um[0], voxel_um[2]), voxel_um)
-    # the refinement fits block means of config.fit_bin voxels (made once per tap); stage 2 and the PSF fit
-    # sample every step2-th row and column
-    step2 = int(config.stride) * max(int(b) for b in config.fit_bin[1:])
-    grid_cache = []
 
-    def grid():
-        if not grid_cache:
-            grid_cache.append(fit_grid(img, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
-                                       factors=config.fit_bin, slice_means=slice_means))
-        return grid_cache[0]
+class _TapContext:
+    """What one tap's location needs at every stage: the image, its grid, the scene, levels and timings."""
 
-    if cold:
-        seeds, peak = seed_beads(norm, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-                                 inside=inside, min_fraction=config.min_visible)
-        lap("seeds")
-        if len(seeds) == 0:
-            return TapResult(pd.DataFrame(columns=BEAD_COLUMNS), "cold", scene=scene, timings=timings, levels=lv)
-        centres, radii, n_slices = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                                 sigma_z_um=sz0, pad_um=3 * sxy0, step=step2)
-        lap("heights")
-        if psf is None:
-            psf = estimate_psf(img, centres, radii, voxel_um=voxel_um, origin_um=origin_um, noise=scene.noise,
-                               stride=step2)
-        scene.psf_sigma_um = tuple(psf)
-        lap("psf")
-        g = grid()
-        res = refine_stack(g.image, centres, radii, voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf,
-                           n_sweeps=config.n_sweeps, n_iter=config.n_iter, noise=g.noise, wall=wall,
-                           stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
-                           max_radius_um=_R_CAP * radius_um)
-        keep = _plausible(res, radius_um, lo, hi)
-        keep &= _not_duplicate(res, keep, radius_um)
-        df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], lo, hi)
-        lap("refine")
-        accuracy_warnings(img, df, radius_um=radius_um, voxel_um=voxel_um, psf_sigma_um=psf, noise=scene.noise)
-        return TapResult(df, "cold", n_refit=len(seeds), scene=scene, timings=timings, levels=lv)
+    def __init__(self, img, voxel_um, origin_um, radius_um, config):
+        self.clock = time.perf_counter()
+        self.timings: dict = {}
+        self.img, self.voxel_um, self.origin_um, self.radius_um, self.config = img, voxel_um, origin_um, radius_um, config
+        self.lo, self.hi = _grid(img.shape, origin_um, voxel_um)
+        self._grid = None
 
-    # ---- warm start: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained
-    psf, noise = scene.psf_sigma_um, scene.noise
+    @classmethod
+    def prepare(cls, img, *, voxel_um, origin_um, radius_um, config, scene, levels, slice_means, cold):
+        """Container, fluid levels, noise, floor and PSF of the tap (the scene's where it has them)."""
+        t = cls(img, voxel_um, origin_um, radius_um, config)
+        if scene is None:
+            scene = SceneInfo()
+            scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
+        t.scene, t.slice_means = scene, slice_means
+        t.inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
+                    if scene.container is not None else None)
+        t.levels = fluid_levels(img, inside=t.inside, block=level_block(radius_um, voxel_um)) if levels is None else levels
+        # a warm tap needs the normalised image only on block means (the search for unexplained darkness) and
+        # around new beads: the full-resolution copy is made only when it is needed
+        t.norm = normalise(img, t.levels) if cold else None
+        if scene.noise is None:
+            scene.noise = image_noise(img, t.levels.dark)
+        t.lap("normalise")
+        if scene.z_floor_um is None and not scene.floor_searched:
+            scene.z_floor_um = find_floor(t.norm if t.norm is not None else normalise(img, t.levels), t.inside,
+                                          voxel_um=voxel_um, origin_um=origin_um)
+            scene.floor_searched = True
+        t.psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
+        t.wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
+        t.sxy0, t.sz0 = effective_sigmas(t.psf or (voxel_um[0], voxel_um[2]), voxel_um)
+        # the refinement fits block means of config.fit_bin voxels (made once per tap); stage 2 and the PSF fit
+        # sample every step2-th row and column
+        t.step2 = int(config.stride) * max(int(b) for b in config.fit_bin[1:])
+        return t
+
+    def lap(self, name: str) -> None:
+        """Add the seconds since the last lap to stage ``name``."""
+        now = time.perf_counter()
+        self.timings[name] = self.timings.get(name, 0.0) + now - self.clock
+        self.clock = now
+
+    def grid(self):
+        """The stack as block means of ``config.fit_bin`` voxels (made once)."""
+        if self._grid is None:
+            self._grid = fit_grid(self.img, voxel_um=self.voxel_um, origin_um=self.origin_um, noise=self.scene.noise,
+                                  factors=self.config.fit_bin, slice_means=self.slice_means)
+        return self._grid
+
+    def refine_kw(self) -> dict:
+        """Keyword arguments of :func:`refine_stack` on the fit grid, shared by a warm tap's refits."""
+        g, c = self.grid(), self.config
+        return dict(voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=self.scene.psf_sigma_um,
+                    n_iter=c.n_iter, noise=g.noise, wall=self.wall, stride=c.stride, max_sweeps=c.max_sweeps,
+                    settle_sigma=c.settle_sigma, max_radius_um=_R_CAP * self.radius_um)
+
+    def result(self, beads, mode, **counts) -> TapResult:
+        return TapResult(beads, mode, scene=self.scene, timings=self.timings, levels=self.levels, **counts)
+
+
+def _locate_cold(t: _TapContext) -> TapResult:
+    """Cold tap: seeds from the distance transform, heights from r(z), PSF where unknown, 3D refinement."""
+    cfg, R = t.config, t.radius_um
+    seeds, peak = seed_beads(t.norm, voxel_um=t.voxel_um, origin_um=t.origin_um, radius_um=R,
+                             inside=t.inside, min_fraction=cfg.min_visible)
+    t.lap("seeds")
+    if len(seeds) == 0:
+        return t.result(pd.DataFrame(columns=BEAD_COLUMNS), "cold")
+    centres, radii, n_slices = stack_heights(t.norm, seeds, R, voxel_um=t.voxel_um, origin_um=t.origin_um,
+                                             sigma_z_um=t.sz0, pad_um=3 * t.sxy0, step=t.step2)
+    t.lap("heights")
+    psf = t.psf
+    if psf is None:
+        psf = estimate_psf(t.img, centres, radii, voxel_um=t.voxel_um, origin_um=t.origin_um, noise=t.scene.noise,
+                           stride=t.step2)
+    t.scene.psf_sigma_um = tuple(psf)
+    t.lap("psf")
+    g = t.grid()
+    res = refine_stack(g.image, centres, radii, voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf,
+                       n_sweeps=cfg.n_sweeps, n_iter=cfg.n_iter, noise=g.noise, wall=t.wall,
+                       stride=cfg.stride, max_sweeps=cfg.max_sweeps, settle_sigma=cfg.settle_sigma,
+                       max_radius_um=_R_CAP * R)
+    keep = _plausible(res, R, t.lo, t.hi)
+    keep &= _not_duplicate(res, keep, R)
+    df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], t.lo, t.hi)
+    t.lap("refine")
+    accuracy_warnings(t.img, df, radius_um=R, voxel_um=t.voxel_um, psf_sigma_um=psf, noise=t.scene.noise)
+    return t.result(df, "cold", n_refit=len(seeds))
+
+
+def _locate_warm(t: _TapContext, prev: pd.DataFrame, coarse) -> TapResult:
+    """Warm tap: refine the previous beads, refit the suspicious, drop the lost, re-detect the unexplained."""
     c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
-    g = grid()
-    fimg = g.image
-    kw = dict(voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf, n_iter=config.n_iter, noise=g.noise,
-              wall=wall, stride=config.stride, max_sweeps=config.max_sweeps, settle_sigma=config.settle_sigma,
-              max_radius_um=_R_CAP * radius_um)
-    res = refine_stack(fimg, c0, r0, n_sweeps=config.warm_sweeps, levels=_prev_levels(prev), **kw)
+    kw = t.refine_kw()
+    res = refine_stack(t.grid().image, c0, r0, n_sweeps=t.config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
-    lap("warm_refine")
-
+    t.lap("warm_refine")
     # a bead's own previous residual is its reference: beads cut by a face or against the wall fit worse than
     # the median on every tap, and judged against the median alone they were dropped and re-detected each tap
     chi_prev = prev["chi"].to_numpy(float) if "chi" in prev.columns else np.full(len(c0), np.nan)
+    res, n_refit, ok = _refit_suspicious(t, res, c0, chi_prev, n_refit, kw)
+    res, n_slices, n_lost, n_refit = _drop_lost(t, res, c0, n_slices, ok, n_refit, kw)
+    res, n_slices, n_new, n_refit, regions, owner, fitted = _add_unexplained(t, res, n_slices, n_refit, coarse, kw)
+    _remember_ghosts(t, regions, owner, fitted)
+    df = _table(res, res.centres, res.radii, n_slices, t.lo, t.hi)
+    # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
+    skipped = 1.0 - n_new / max(len(df), 1)
+    return t.result(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped)
 
-    # a residual above lost_chi times the reference gets the bead and its neighbours refitted; it is dropped as lost
-    # when the excess over the reference exceeds what lost_chi allows on single voxels: on block means of n voxels
-    # the noise variance is n times smaller while a smooth model error stays, so the excess in noise units grows
-    # n-fold (a bead that moved 5 um beside neighbours fitted once showed 1.6x its previous residual on 2x4x4
-    # blocks and was dropped and re-detected every tap)
-    n_block = float(np.prod(config.fit_bin))
-    allow2 = 1.0 + n_block * (config.lost_chi**2 - 1.0)
 
-    def judge(r):
-        moved = np.linalg.norm(r.centres - c0, axis=1)
-        med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
-        ref = np.fmax(med, np.nan_to_num(chi_prev, nan=med))
-        return _plausible(r, radius_um, lo, hi), r.rms**2 > allow2 * ref**2, moved, r.rms > config.lost_chi * ref
+def _judge(t: _TapContext, r, c0, chi_prev):
+    """(plausible, misfit, moved, poor) of a warm tap's fits against the previous tap.
 
-    plausible, misfit, moved, poor = judge(res)
-    suspicious = ~plausible | poor | (moved > 0.05 * radius_um)
+    A residual above ``lost_chi`` times the reference is *poor* (the bead and its neighbours get
+    refitted); a *misfit* (dropped as lost) needs the excess over the reference to exceed what
+    ``lost_chi`` allows on single voxels: on block means of n voxels the noise variance is n times
+    smaller while a smooth model error stays, so the excess in noise units grows n-fold.
+    """
+    cfg = t.config
+    allow2 = 1.0 + float(np.prod(cfg.fit_bin)) * (cfg.lost_chi**2 - 1.0)
+    moved = np.linalg.norm(r.centres - c0, axis=1)
+    med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
+    ref = np.fmax(med, np.nan_to_num(chi_prev, nan=med))
+    return _plausible(r, t.radius_um, t.lo, t.hi), r.rms**2 > allow2 * ref**2, moved, r.rms > cfg.lost_chi * ref
+
+
+def _refit_suspicious(t: _TapContext, res, c0, chi_prev, n_refit, kw):
+    """Refit the implausible, poorly fitting or moved beads with their neighbours; return the fits to keep."""
+    R = t.radius_um
+    plausible, misfit, moved, poor = _judge(t, res, c0, chi_prev)
+    suspicious = ~plausible | poor | (moved > 0.05 * R)
     if suspicious.any():
         # refit the suspicious beads and their neighbours together (a moved bead misleads its neighbours' fits);
         # fits that did not converge to a bead (a jumped bead's old place holds fluid or another bead) are left
-        # out of the model meanwhile: kept, their ball misled the neighbours' refits, which were then dropped and
-        # re-detected as well (stay: lost, and re-detected where the image still has a bead)
-        near = _around(np.where(plausible[:, None], res.centres, c0), suspicious, 2.2 * radius_um)
+        # out of the model meanwhile: kept, their ball would mislead the neighbours' refits (stay: lost, and
+        # re-detected where the image still has a bead)
+        near = _around(np.where(plausible[:, None], res.centres, c0), suspicious, 2.2 * R)
         stay = np.flatnonzero(plausible)
         sub = _subset(res, stay)
-        res2 = refine_stack(fimg, sub.centres, sub.radii, n_sweeps=2, active=near[stay], levels=sub.levels, **kw)
+        res2 = refine_stack(t.grid().image, sub.centres, sub.radii, n_sweeps=2, active=near[stay], levels=sub.levels,
+                            **kw)
         _keep_frozen_stats(res2, sub, near[stay])
         res = _merge(res, res2, stay)
         n_refit += int(near[stay].sum())
-        plausible, misfit, moved, _ = judge(res)
-        lap("suspicious_refit")
-    ok = plausible & ~misfit & (moved < 0.5 * radius_um)
+        plausible, misfit, moved, _ = _judge(t, res, c0, chi_prev)
+        t.lap("suspicious_refit")
+    ok = plausible & ~misfit & (moved < 0.5 * R)
+    return res, n_refit, ok
+
+
+def _drop_lost(t: _TapContext, res, c0, n_slices, ok, n_refit, kw):
+    """Drop the lost beads (jumped or left) and refit the kept beads beside them without their ball."""
+    R = t.radius_um
     n_lost = int((~ok).sum())
     gone = np.vstack([res.centres[~ok], c0[~ok]])   # where the lost beads were fitted and where they had been
     res = _subset(res, ok)
     n_slices = n_slices[ok]
     if n_lost and len(res.centres):
-        # the kept beads beside a lost one were fitted against its ball (a jumper's old place holds fluid): refit
-        # them without it (three beads beside a lowsnr jump otherwise stayed 4-10 um off, chi 2.6-3.7, once the
-        # fast preset's fits ran settling sweeps)
+        # the kept beads beside a lost one were fitted against its ball (a jumper's old place holds fluid)
         gone = gone[np.all(np.isfinite(gone), axis=1)]
         n_kept = len(res.centres)
-        near = _around(np.vstack([res.centres, gone]), np.arange(n_kept + len(gone)) >= n_kept,
-                       2.2 * radius_um)[:n_kept]
+        near = _around(np.vstack([res.centres, gone]), np.arange(n_kept + len(gone)) >= n_kept, 2.2 * R)[:n_kept]
         if near.any():
-            res4 = refine_stack(fimg, res.centres, res.radii, n_sweeps=2, active=near, levels=res.levels, **kw)
+            res4 = refine_stack(t.grid().image, res.centres, res.radii, n_sweeps=2, active=near, levels=res.levels,
+                                **kw)
             _keep_frozen_stats(res4, res, near)
             n_refit += int(near.sum())
-            keep = _plausible(res4, radius_um, lo, hi)
+            keep = _plausible(res4, R, t.lo, t.hi)
             n_lost += int((~keep).sum())
             res, n_slices = _subset(res4, keep), n_slices[keep]
-        lap("lost_refit")
-    # unexplained dark matter: dark in the image, not dark in the model of the kept beads
+        t.lap("lost_refit")
+    return res, n_slices, n_lost, n_refit
+
+
+def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, kw):
+    """Seed and fit new beads where the image is dark and the model of the kept beads is not."""
+    cfg, R, img, lv = t.config, t.radius_um, t.img, t.levels
+    psf = t.scene.psf_sigma_um
     seeds, owner, regions, seen = _unexplained_seeds(
-        img, lv, inside, res.centres, res.radii, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-        psf_sigma_um=psf, wall=wall, min_fraction=config.min_visible, ghosts=scene.ghosts, coarse=coarse)
-    scene.ghosts = list(seen)
-    lap("unexplained")
+        img, lv, t.inside, res.centres, res.radii, voxel_um=t.voxel_um, origin_um=t.origin_um, radius_um=R,
+        psf_sigma_um=psf, wall=t.wall, min_fraction=cfg.min_visible, ghosts=t.scene.ghosts, coarse=coarse)
+    t.scene.ghosts = list(seen)
+    t.lap("unexplained")
     n_new = len(seeds)
     fitted = np.zeros(0, bool)
-    if n_new:
-        norm = normalise(img, lv)
-        sxy, sz = effective_sigmas(psf, voxel_um)
-        new_c, new_r, new_ns = stack_heights(norm, seeds, radius_um, voxel_um=voxel_um, origin_um=origin_um,
-                                             sigma_z_um=sz, pad_um=3 * sxy, step=step2)
-        centres = np.vstack([res.centres, new_c])
-        radii = np.concatenate([res.radii, new_r])
-        n_slices = np.concatenate([n_slices, new_ns])
-        lv_new = np.repeat(np.median(res.levels, axis=0, keepdims=True) if len(res.levels) else
-                           np.array([[np.percentile(img, 1), np.ptp(np.percentile(img, [1, 99])), 0, 0, 0]]), n_new, 0)
-        lv_new[:, 2:] = 0.0
-        focus = np.r_[np.zeros(len(res.centres), bool), np.ones(n_new, bool)]
-        levels = np.vstack([res.levels, lv_new])
-        # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
-        # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
-        res_new = refine_stack(fimg, centres, radii, n_sweeps=1, active=focus, levels=levels,
-                               **{**kw, "max_sweeps": None})
-        n_refit += n_new
-        keep = ~focus | _plausible(res_new, radius_um, lo, hi)
-        fitted = keep[len(res.centres):]
-        centres = np.where(focus[:, None], res_new.centres, centres)[keep]
-        radii = np.where(focus, res_new.radii, radii)[keep]
-        levels = np.where(focus[:, None], res_new.levels, levels)[keep]
-        n_slices, focus = n_slices[keep], focus[keep]
-        base = _pad(res, n_new)
-        base = _subset(base, keep)
-        if focus.any():
-            near = _around(centres, focus, 2.2 * radius_um)
-            res3 = refine_stack(fimg, centres, radii, n_sweeps=config.n_sweeps, active=near, levels=levels, **kw)
-            _keep_frozen_stats(res3, base, near)
-            res = res3
-            n_refit += int(near.sum())
-            keep = _plausible(res, radius_um, lo, hi)
-            keep &= _not_duplicate(res, keep, radius_um, prefer=~focus)
-            res, n_slices = _subset(res, keep), n_slices[keep]
-        else:
-            res = _subset(base, np.ones(len(n_slices), bool))
-        lap("new_refit")
-    # a small region where no bead fitted (no seed at all, or none of its own seeds converged) is remembered and
-    # skipped while it stays the same; a region whose seeds were all another region's duplicates is not
-    bead_um3 = (4 / 3) * math.pi * radius_um**3
+    if not n_new:
+        return res, n_slices, n_new, n_refit, regions, owner, fitted
+    fimg = t.grid().image
+    norm = normalise(img, lv)
+    sxy, sz = effective_sigmas(psf, t.voxel_um)
+    new_c, new_r, new_ns = stack_heights(norm, seeds, R, voxel_um=t.voxel_um, origin_um=t.origin_um,
+                                         sigma_z_um=sz, pad_um=3 * sxy, step=t.step2)
+    centres = np.vstack([res.centres, new_c])
+    radii = np.concatenate([res.radii, new_r])
+    n_slices = np.concatenate([n_slices, new_ns])
+    lv_new = np.repeat(np.median(res.levels, axis=0, keepdims=True) if len(res.levels) else
+                       np.array([[np.percentile(img, 1), np.ptp(np.percentile(img, [1, 99])), 0, 0, 0]]), n_new, 0)
+    lv_new[:, 2:] = 0.0
+    focus = np.r_[np.zeros(len(res.centres), bool), np.ones(n_new, bool)]
+    levels = np.vstack([res.levels, lv_new])
+    # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
+    # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
+    res_new = refine_stack(fimg, centres, radii, n_sweeps=1, active=focus, levels=levels,
+                           **{**kw, "max_sweeps": None})
+    n_refit += n_new
+    keep = ~focus | _plausible(res_new, R, t.lo, t.hi)
+    fitted = keep[len(res.centres):]
+    centres = np.where(focus[:, None], res_new.centres, centres)[keep]
+    radii = np.where(focus, res_new.radii, radii)[keep]
+    levels = np.where(focus[:, None], res_new.levels, levels)[keep]
+    n_slices, focus = n_slices[keep], focus[keep]
+    base = _subset(_pad(res, n_new), keep)
+    if focus.any():
+        near = _around(centres, focus, 2.2 * R)
+        res3 = refine_stack(fimg, centres, radii, n_sweeps=cfg.n_sweeps, active=near, levels=levels, **kw)
+        _keep_frozen_stats(res3, base, near)
+        res = res3
+        n_refit += int(near.sum())
+        keep = _plausible(res, R, t.lo, t.hi)
+        keep &= _not_duplicate(res, keep, R, prefer=~focus)
+        res, n_slices = _subset(res, keep), n_slices[keep]
+    else:
+        res = _subset(base, np.ones(len(n_slices), bool))
+    t.lap("new_refit")
+    return res, n_slices, n_new, n_refit, regions, owner, fitted
+
+
+def _remember_ghosts(t: _TapContext, regions, owner, fitted) -> None:
+    """Remember small regions where no bead fitted, so an unchanged one is skipped on later taps.
+
+    A region counts when it had no seed at all, or none of its own seeds converged; a region whose
+    seeds were all another region's duplicates does not.
+    """
+    bead_um3 = (4 / 3) * math.pi * t.radius_um**3
     for g, (centroid, volume, seeded) in enumerate(regions):
         mine = owner == g
         failed = (not seeded) or (mine.any() and not fitted[mine].any())
         if failed and volume < 0.5 * bead_um3:
-            scene.ghosts.append((centroid, volume))
-    df = _table(res, res.centres, res.radii, n_slices, lo, hi)
-    # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
-    skipped = 1.0 - n_new / max(len(df), 1)
-    return TapResult(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped, scene=scene,
-                     timings=timings, levels=lv)
+            t.scene.ghosts.append((centroid, volume))
 
 
 def _around(centres, focus, radius):
@@ -471,7 +540,6 @@ def _around(centres, focus, radius):
 
 
 def _pad(res, n):
-    from .refine import RefineResult
 
     def grow(a, fill):
         return np.concatenate([a, np.full((n,) + a.shape[1:], fill, a.dtype)])
@@ -483,7 +551,6 @@ def _pad(res, n):
 
 def _merge(full, part, idx):
     """``full`` with rows ``idx`` replaced by the rows of ``part`` (a refit of that subset)."""
-    from .refine import RefineResult
 
     def put(a, b):
         a = a.copy()
@@ -516,8 +583,6 @@ def _prev_levels(prev):
 def _unexplained_mask(norm, centres, radii, *, voxel_um, origin_um, psf_sigma_um, wall, dark_max=0.5,
                       explained_min=0.1):
     """``(norm < dark_max) & (model_image(...) < explained_min)`` without rendering the whole model."""
-    from . import _kernels as K
-    from .refine import wall_darkness
 
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
     org = np.asarray(origin_um, np.float64)
@@ -565,7 +630,6 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     from scipy import ndimage as ndi
     from scipy.spatial import cKDTree
 
-    from .detect import Levels, bin_factors, block_mean, block_normalised
 
     vox = np.asarray(voxel_um, float)
     org = np.asarray(origin_um, float)
@@ -652,7 +716,6 @@ def _not_duplicate(res, keep, radius_um, prefer=None):
 
 
 def _subset(res, keep):
-    from .refine import RefineResult
 
     return RefineResult(res.centres[keep], res.radii[keep], res.sigma[keep], res.levels[keep], res.rms[keep],
                         res.nvox[keep], res.sweeps, res.noise, None if res.contrast_z is None else res.contrast_z[keep])

@@ -19,15 +19,16 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tapjump.files import atomic_path, atomic_write_text
+from tapjump.conventions import DIAMETER_UM, JUMP_COLUMNS, JUMP_D, POSITION_COLUMNS
 from tapjump.errors import ParameterError, SequenceError
+from tapjump.files import atomic_path, atomic_write_text
 
 from .config import TrackConfig
-from tapjump.conventions import DIAMETER_UM, JUMP_COLUMNS, JUMP_D, POSITION_COLUMNS
-
+from .detect import Container, bin_factors, tap_blocks
 from .jumps import catalogue_jumps
 from .link import link_taps, phase_spectrum, register_shift
 from .locate import BEAD_COLUMNS, SceneInfo, locate_stack
+from .section import locate_section, resolve_track_signs
 
 __all__ = ["track", "TrackResult", "POSITION_COLUMNS", "rerun_jumps"]
 
@@ -102,7 +103,6 @@ def _scene_dict(scene: SceneInfo) -> dict:
 
 
 def _scene_from(info: dict) -> SceneInfo:
-    from .detect import Container
 
     s = info.get("scene", {})
     c = s.get("container")
@@ -300,7 +300,6 @@ class _BlockRunner:
         under half a voxel are left to the warm fit anyway.  The levels are
         those ``locate_stack`` takes (the scene's container known from the first tap).
         """
-        from .detect import bin_factors, tap_blocks
 
         f = bin_factors(self.radius, self.seq.voxel_um)
         self._coarse_voxel = tuple(float(v) * b for v, b in zip(self.seq.voxel_um, f))
@@ -325,7 +324,6 @@ class _BlockRunner:
 
 
     def _section(self, i, tap, img, part, t0, read_s=0.0):
-        from .section import locate_section
 
         res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
                              config=self.config, scene=self.scene if self.scene_ready else None)
@@ -381,14 +379,12 @@ def _section_floor(seq, config):
 
 
 def _positions(beads, seq, diameter, config, shifts, wall=None):
-    from .detect import Container
 
     container = Container(tuple(wall["axis_yx_um"]), wall["diameter_um"]) if wall else None
     cols = POSITION_COLUMNS
     if len(beads) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     if seq.is_section:  # the sign of h is not known yet: link on |h|, then decide the sign per trajectory
-        from .section import resolve_track_signs
 
         unsigned = beads.copy()
         unsigned["z_um"] = float(seq.origin_um[0]) + unsigned["h_um"].abs()

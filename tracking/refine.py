@@ -18,8 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import _kernels as K
+from .detect import block_mean
+
 __all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "colour_classes", "model_image", "image_noise",
-           "wall_darkness", "FitGrid", "fit_grid", "auto_fit_bin"]
+           "wall_darkness", "FitGrid", "fit_grid"]
 
 
 @dataclass
@@ -43,15 +46,6 @@ class FitGrid:
     origin_um: tuple
     noise: tuple
     factors: tuple = (1, 1, 1)
-
-
-def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0) -> tuple[int, int, int]:
-    """Block sizes (z, y, x) in voxels for :func:`fit_grid`: blocks of at most ``block_R`` bead radii per axis.
-
-    R/6 gives (2, 4, 4) for 600 µm beads on 24 x 12 x 12 µm voxels and (1, 2, 2)
-    on 48 x 24 x 24 µm voxels; (1, 1, 1) where the voxels are already that coarse.
-    """
-    return tuple(int(max(1, math.floor(block_R * float(radius_um) / float(v) + 1e-9))) for v in voxel_um)
 
 
 def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_means=None) -> FitGrid:
@@ -85,7 +79,6 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_mean
     -------
     FitGrid
     """
-    from .detect import block_mean
 
     img = np.asarray(image)
     f = np.array([max(1, min(int(b), int(n))) for b, n in zip(factors, img.shape)], int)
@@ -129,7 +122,6 @@ def colour_classes(nb_ptr, nb_idx, active) -> list:
     neighbours has, so the classes (and every sweep built on them) are
     deterministic.
     """
-    from . import _kernels as K
 
     n = len(active)
     colour = np.empty(n, np.int64)
@@ -391,7 +383,6 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     -------
     RefineResult
     """
-    from . import _kernels as K
 
     img = np.ascontiguousarray(image)
     if img.dtype.kind not in "uif":
@@ -493,7 +484,6 @@ def wall_darkness(shape_yx, origin_yx, voxel_yx, wall, sigma_xy_um) -> np.ndarra
 def model_image(shape, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
                 wall=None):
     """Dark-fraction image sum_j m_j of the model (1 inside beads, 0 in the fluid), plus the wall's glass."""
-    from . import _kernels as K
 
     sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
     out = np.zeros(tuple(int(s) for s in shape), np.float64)

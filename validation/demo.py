@@ -29,6 +29,8 @@ from pathlib import Path
 
 from tapjump.config import Config
 
+from .validate import summary_table, validate
+
 __all__ = ["DemoConfig", "run_demo"]
 
 
@@ -112,7 +114,6 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
     from tapjump.simulation import SimConfig, simulate
     from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
 
-    from .validate import validate
 
     config = config or DemoConfig()
     out = Path(out)
@@ -159,7 +160,6 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
 
 def format_report(res, seconds: dict, out) -> str:
     """The text ``tapjump demo`` prints: results table, jumps, stage times, outputs."""
-    from .validate import summary_table
 
     table = summary_table(res.score)
     width = max(len(q) for q in table["quantity"])

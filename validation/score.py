@@ -22,6 +22,9 @@ import pandas as pd
 
 from tapjump.conventions import AMBIGUOUS_D, JUMP_D
 
+from .crb import crb_centre
+from .isbi import isbi_scores
+
 __all__ = ["match_tap", "score", "Score"]
 
 AXES = ("x", "y", "z")
@@ -70,15 +73,15 @@ class Score:
 
 
 def _ks_pixel_locking(found_frac, true_frac):
-    from scipy.stats import ks_2samp
-
     import warnings
+
+    from scipy.stats import ks_2samp
 
     if len(found_frac) < 5:
         return math.nan, math.nan
     with warnings.catch_warnings():
         # scipy falls back to the asymptotic p-value when the exact one does not converge, and says so:
-        # the fallback is the answer wanted here (it raised under pytest's warnings-as-errors)
+        # the fallback is the answer wanted here (the warning would raise under pytest's warnings-as-errors)
         warnings.filterwarnings("ignore", "ks_2samp: Exact calculation unsuccessful", RuntimeWarning)
         res = ks_2samp(found_frac, true_frac)
     return float(res.statistic), float(res.pvalue)
@@ -217,7 +220,7 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
 
 
 def add_section_scores(add, ms, R, diameter_um):
-    """Single sections: height and sign of the beads with |h| in [0.1 R, 0.9 R] (the tracker issue's band)."""
+    """Single sections: height and sign of the beads with |h| in [0.1 R, 0.9 R] (the band of docs/sections.md)."""
     h, ht = ms["h_um"].to_numpy(), ms["true_h_um"].to_numpy()
     band = (np.abs(ht) >= 0.1 * R) & (np.abs(ht) <= 0.9 * R)
     add("section_n_band", int(band.sum()))
@@ -235,7 +238,6 @@ def add_isbi_scores(add, positions, scored_truth, unscored_found, gate_um):
     periodic copy); found positions matched in their tap to a bead that is
     not scored are left out, as in recall and precision.
     """
-    from .isbi import isbi_scores
 
     t = scored_truth
     key = t["particle"].to_numpy(np.int64)
@@ -262,7 +264,6 @@ def add_isbi_scores(add, positions, scored_truth, unscored_found, gate_um):
 
 def add_crb(add, render_params, ms):
     """Cramer-Rao bound of an isolated bead's centre under the render model, and the RMSE over it."""
-    from .crb import crb_centre
 
     crb = crb_centre(render_params)
     for k, ax in enumerate(("z", "y", "x")):

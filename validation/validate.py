@@ -33,8 +33,10 @@ import numpy as np
 import pandas as pd
 
 from tapjump.conventions import DIAMETER_UM
-from tapjump.files import atomic_path, atomic_write_text
 from tapjump.errors import SequenceError
+from tapjump.files import atomic_path, atomic_write_text
+
+from .score import score
 
 __all__ = ["validate", "ValidationResult", "SUMMARY", "summary_table"]
 
@@ -143,7 +145,6 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     from tapjump.acquisition import open_sequence
     from tapjump.tracking import TrackConfig, track
 
-    from .score import score
 
     seqdir = Path(seqdir)
     if not seqdir.is_dir():
@@ -223,7 +224,7 @@ def plot_validation(sc, positions, truth, *, diameter_um: float, path) -> Path:
         if np.isfinite(crb):
             ax.axvline(1e3 * crb / diameter_um, color=colour, ls=":", lw=1)
             ax.axvline(-1e3 * crb / diameter_um, color=colour, ls=":", lw=1)
-    # in units of 1e-3 D: tick labels like -0.0008 overlapped each other
+    # in units of 1e-3 D: tick labels like -0.0008 would overlap each other
     ax.set_xlabel("found - true centre (10^-3 D); dotted: +-Cramer-Rao bound")
     ax.set_ylabel("beads x taps")
     ax.legend(fontsize=8)

@@ -66,7 +66,14 @@ def run(args) -> int:
     import time
 
     from tapjump.errors import ParameterError
-    from tapjump.simulation.render import RenderParams, Window, default_window, load_positions, parse_taps, render_sequence
+    from tapjump.simulation.render import (
+        RenderParams,
+        Window,
+        default_window,
+        load_positions,
+        parse_taps,
+        render_sequence,
+    )
 
     params = RenderParams.preset(args.preset, **_overrides(args))
     source = load_positions(args.source, diameter_um=params.diameter_um)

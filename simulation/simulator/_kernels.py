@@ -6,20 +6,17 @@ only randomness is :func:`uniform`, a counter-based hash of
 ``(seed, stream, a, b)``, so a run is reproducible from its seed whatever order
 or process computes it.
 
-Speed of :func:`settle` (Dec 2026).  A late tap of the paper's run (N = 4096,
-32 R floor, noise 0.01) makes ~2.2e5 sphere visits in ~115 sweeps, ~49 moves
-per sphere: the cost is the work per visit, not the per-sweep scans.  It was
-dominated by the candidate search (27 cells of ~1.3 spheres each, ~36
-distance tests to find ~5 spheres within reach).  The candidates now come
-from per-sphere neighbour lists (radius reach + ``LIST_SKIN``), filtered with
-the same distance test and sorted into the order the 27-cell scan meets them,
-so every move sees exactly the candidates, in exactly the order, of the
-cell scan: the results are bit-identical to the plain cell scan (checked:
-20 taps from a 10^4-tap checkpoint, max |dpos| = 0, same phi.csv rows).
-Also: the cell list is rebuilt only after a sweep in which some sphere
-changed cell (otherwise it is the same list), the candidates' separations
-are computed once per visit, the noise hash's per-sweep part once per sweep,
-and a re-projection pass that found no overlap skips the overlap re-check.
+Where :func:`settle`'s time goes: a late tap of a full run (N = 4096, 32 R floor,
+noise 0.01) makes ~2.2e5 sphere visits in ~115 sweeps, so the cost is the work
+per visit, not the per-sweep scans.  Each visit takes its candidates from a
+per-sphere neighbour list (radius reach + ``LIST_SKIN``), filtered with the
+distance test and sorted into the order a 27-cell scan meets them, so every
+move sees exactly the candidates, in exactly the order, of the cell scan (the
+results are bit-identical to it).  The cell list is rebuilt only after a sweep
+in which some sphere changed cell, the candidates' separations are computed
+once per visit, the noise hash's per-sweep part once per sweep, and a
+re-projection pass that found no overlap skips the overlap re-check.  Measured
+speeds are in ``docs/simulation.md``.
 """
 
 from __future__ import annotations

@@ -24,6 +24,8 @@ import pandas as pd
 
 from tapjump.errors import ParameterError
 
+from .run import Run, load_run
+
 __all__ = ["random_walk", "fit_alpha", "random_walk_from_run", "msd_from_run"]
 
 
@@ -113,7 +115,6 @@ def msd_from_run(run, stride: int = 1) -> pd.DataFrame:
     stride : int
         Use every ``stride``-th stored frame.
     """
-    from .run import Run, load_run
     if not isinstance(run, Run):
         run = load_run(run)
     g = run._group()
@@ -145,7 +146,6 @@ def random_walk_from_run(path, *, walkers: int = 4096, seed: int = 0,
         ``tap, phi, msd_rw_D2`` (and ``msd_sim_D2`` where the run stored every
         frame); ``attrs``: alpha_D, alpha_fit, phi0, phi_max.
     """
-    from .run import load_run
     run = load_run(path)
     phi = run.phi.sort_values("tap")
     if phi["tap"].iloc[0] != 0 or not np.array_equal(phi["tap"].to_numpy(), np.arange(len(phi))):

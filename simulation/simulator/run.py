@@ -35,16 +35,18 @@ import numpy as np
 import pandas as pd
 
 from tapjump.conventions import JUMP_D, SIM_JUMP_COLUMNS
-from tapjump.files import atomic_path, atomic_write_text
 from tapjump.errors import ParameterError, SequenceError
+from tapjump.files import atomic_path, atomic_write_text
 
+from .packing import phi_profile
 from .tap import SimConfig, State, do_tap, initial_packing, tap0_row
 
 __all__ = ["simulate", "load_run", "Run", "MODEL_CHOICES", "software_version"]
 
 JUMP_COLUMNS = SIM_JUMP_COLUMNS
 
-#: Written to run.json: the reconstruction choices (see tapjump.simulation.simulator.tap's docstring).
+#: Written to run.json: the reconstruction choices (see tapjump.simulation.simulator.tap's docstring and
+#: docs/simulation.md).
 MODEL_CHOICES = {
     "redeposition": ("nonsequential sweeps; every mobile sphere, bottom to top by cell layer, moves "
                      "once per sweep by `step` R along the constrained steepest descent v* "
@@ -307,18 +309,54 @@ def _loop(cfg: SimConfig, state: State, w: _Writer, progress: bool) -> None:
 
 @dataclass
 class Run:
-    """A run directory opened for reading (see :func:`load_run`)."""
+    """A run directory opened for reading (see :func:`load_run`).
+
+    ``config`` is None, and ``phi`` and ``jumps`` may be None, for a directory
+    opened with ``strict=False`` that holds only ``run.json`` and ``positions.zarr``.
+    """
 
     path: Path
     meta: dict
-    config: SimConfig
-    phi: pd.DataFrame
-    jumps: pd.DataFrame
+    config: SimConfig | None
+    phi: pd.DataFrame | None
+    jumps: pd.DataFrame | None
 
     @property
     def L(self) -> float:
         """Box side (R)."""
-        return float(self.config.box)
+        if self.config is not None:
+            return float(self.config.box)
+        return float(_find_key(self.meta, ("L", "box", "box_R")))
+
+    @property
+    def radius_R(self) -> float:
+        """Sphere radius in the run's length unit (1: lengths in R)."""
+        return float(_find_key(self.meta, ("radius", "radius_R")) or 1.0)
+
+    @property
+    def radii_R(self) -> np.ndarray | None:
+        """One radius per sphere (R) where ``run.json`` lists them (polydisperse runs), else None."""
+        radii = self.meta.get("radii")
+        return np.asarray(radii, float) if isinstance(radii, list) else None
+
+    def frame_um(self, frame: int, diameter_um: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sphere ids, unwrapped centres (x, y, z) and radii of stored frame ``frame``, micrometres.
+
+        Parameters
+        ----------
+        frame : int
+            Index of the stored frame (see :meth:`frame_of_tap`).
+        diameter_um : float
+            Bead diameter D that converts the run's units (R = D / 2) to micrometres.
+        """
+        um_per_R = 0.5 * diameter_um / self.radius_R
+        p = self.unwrapped(frame).astype(float, copy=False)
+        p *= um_per_R
+        n = len(p)
+        radii = self.radii_R
+        r = (radii * um_per_R if radii is not None and len(radii) == n
+             else np.full(n, self.radius_R * um_per_R))
+        return np.arange(n, dtype=np.int64), p, r
 
     @property
     def taps(self) -> np.ndarray:
@@ -349,7 +387,6 @@ class Run:
 
         Returns ``(z_centres_R, phi)``; see :func:`tapjump.simulation.simulator.packing.phi_profile`.
         """
-        from .packing import phi_profile
         return phi_profile(self.positions(frame), self.L, dz=dz)
 
     def jumps_by_region(self, threshold_D: float = JUMP_D,
@@ -393,23 +430,80 @@ class Run:
         return int(idx[0])
 
 
-def load_run(path) -> Run:
-    """Open a run directory written by :func:`simulate`.
+def _find_key(d, names):
+    """First numeric value under one of ``names`` in a nested dictionary (top level first)."""
+    if isinstance(d, dict):
+        for n in names:
+            if n in d and isinstance(d[n], (int, float)):
+                return d[n]
+        for v in d.values():
+            r = _find_key(v, names)
+            if r is not None:
+                return r
+    return None
+
+
+def load_run(path, *, strict: bool = True) -> Run:
+    """Open a run directory written by :func:`simulate`: the one reader of run directories.
+
+    Parameters
+    ----------
+    path : path-like
+        The run directory.
+    strict : bool
+        True (the default): the directory must hold the simulator's
+        ``run.json`` with its ``config``, ``phi.csv`` and ``jumps.parquet``.
+        False: only ``run.json`` with the box side (``L`` or ``box``, R) and
+        ``positions.zarr`` are needed; ``phi.csv`` and ``jumps.parquet`` are
+        read where present (the renderer and the analysis read positions
+        written by other tools this way).
 
     Returns
     -------
     Run
         ``.config`` (SimConfig), ``.meta`` (run.json), ``.phi`` (DataFrame),
         ``.jumps`` (DataFrame), ``.positions(frame)``, ``.unwrapped(frame)``,
-        ``.taps``.
+        ``.frame_um(frame, diameter_um)``, ``.taps``.
+
+    Raises
+    ------
+    SequenceError
+        A file that is missing or cannot be read, named with the fix.
     """
     path = Path(path)
+    if strict:
+        try:
+            meta = json.loads((path / "run.json").read_text())
+            cfg = SimConfig.from_dict(meta["config"])
+            phi = pd.read_csv(path / "phi.csv")
+            jumps = pd.read_parquet(path / "jumps.parquet")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise SequenceError(path, f"not a readable simulation run directory ({exc})",
+                                "give a directory written by `tapjump simulate`") from None
+        return Run(path, meta, cfg, phi, jumps)
     try:
         meta = json.loads((path / "run.json").read_text())
-        cfg = SimConfig.from_dict(meta["config"])
-        phi = pd.read_csv(path / "phi.csv")
-        jumps = pd.read_parquet(path / "jumps.parquet")
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise SequenceError(path, f"not a readable simulation run directory ({exc})",
-                            "give a directory written by `tapjump simulate`") from None
-    return Run(path, meta, cfg, phi, jumps)
+    except (OSError, ValueError) as exc:
+        raise SequenceError(path / "run.json", f"cannot read the run parameters ({exc})",
+                            "give a complete run directory written by `tapjump simulate`") from None
+    if _find_key(meta, ("L", "box", "box_R")) is None:
+        raise SequenceError(path / "run.json", "the box side (L or box, in R) is missing",
+                            "give a run directory written by `tapjump simulate`")
+    cfg = None
+    if isinstance(meta.get("config"), dict):
+        try:
+            cfg = SimConfig.from_dict(meta["config"])
+        except (TypeError, ValueError):
+            cfg = None
+    run = Run(path, meta, cfg, None, None)
+    try:
+        g = run._group()
+        g["positions"], g["images"], g["taps"]
+    except Exception as exc:  # noqa: BLE001 - any store failure is a bad input
+        raise SequenceError(path / "positions.zarr", f"cannot open the positions store ({exc})",
+                            "the store needs arrays positions (F, N, 3), images (F, N, 2) and taps (F,)") from None
+    if (path / "phi.csv").is_file():
+        run.phi = pd.read_csv(path / "phi.csv")
+    if (path / "jumps.parquet").is_file():
+        run.jumps = pd.read_parquet(path / "jumps.parquet")
+    return run

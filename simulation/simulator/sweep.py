@@ -15,6 +15,9 @@ import pandas as pd
 
 from tapjump.files import atomic_write_text
 
+from .run import load_run, simulate
+from .tap import SimConfig
+
 __all__ = ["run_sweep", "run_one", "summarize", "run_name"]
 
 
@@ -25,8 +28,6 @@ def run_name(cfg) -> str:
 
 def run_one(cfg_dict: dict, out: str) -> dict:
     """Run (or resume, or reuse) one simulation; returns its summary row."""
-    from .run import load_run, simulate
-    from .tap import SimConfig
 
     cfg = SimConfig.from_dict(cfg_dict)
     out = Path(out)
@@ -41,7 +42,6 @@ def run_one(cfg_dict: dict, out: str) -> dict:
 
 def summarize(out) -> dict:
     """Final Phi and jump counts of a run directory."""
-    from .run import load_run
 
     run = load_run(out)
     phi = run.phi

@@ -1,8 +1,7 @@
 """The tapping model: dilation plus nonsequential steric redeposition, with optional jump inhibition.
 
 Model (Ribiere et al., PRL; Philippe & Bideau, PRE 63, 051304 for the
-redeposition, whose full text we could not read -- what follows is our
-reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
+redeposition, as reconstructed in ``docs/simulation.md``):
 
 * N hard spheres of radius R = 1 in a box of side L (R), periodic in x and y,
   flat floor at z = 0 (centres z >= 1), free top.  float64 throughout.
@@ -13,15 +12,12 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   by ``s v*/|v*|`` where v* = argmin |v - g|^2 subject to n_k . v >= 0 for
   its contacts (free fall, rolling on one sphere, rolling in the groove of
   two): constant speed, so a sphere rolls down a shallow slope as fast as it
-  falls (moving by s v* instead gave about a third fewer jumps, mostly at the
-  surface: N = 1024, 16 R floor, s = 0.02 R, 1000 taps, seeds 0-1: 113 and
-  170 vs 196 and 222).  ``roll = "proportional"`` (``--roll proportional``)
+  falls.  ``roll = "proportional"`` (``--roll proportional``)
   moves by s v* instead: speed proportional to gravity's tangential
   component (s sin a on a slope a), the noise ball scaled by |v*| alike, free
   fall unchanged, the snap of groove rolling to the groove circle's lowest
   point still done once that point is within s; it is an option for model
-  studies, the default stays ``"constant"`` (see
-  ``docs/notes/simulator-fidelity.md``, session 6).  The move is cut at the
+  studies, the default is ``"constant"``.  The move is cut at the
   first new contact (analytic, straight segment), then re-projected onto the contacts to remove the
   second-order penetration of rolling.  A sphere with v* = 0 (floor, or the
   vertical inside the cone of its contact normals) is supported and skipped
@@ -33,7 +29,7 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   ``noise * s``; a perturbed move that would go up or into a contact falls
   back to s v*/|v*|.  Random numbers come from a counter-based hash of
   (seed, tap, sweep, sphere), so runs are bit-identical whatever the threads
-  or resume point.
+  or resume point.  ``noise = 0`` makes the tap a deterministic map.
 * **Jump inhibition** (the PRL's rule): if a sphere's net displacement
   d_i = |r_i - r_i(before the tap)| (3D, unwrapped, measured from the packing
   before the dilation) exceeds 2<d> while its net dz < 0, the displacement is
@@ -49,67 +45,8 @@ reconstruction, documented choice by choice; see ``notes/simulation-model.md``):
   would take the sphere beyond d*_i downwards is refused and the sphere is
   frozen where it is for the rest of the tap (an obstacle for the others).
 
-Calibration (free parameters: step s, noise; fixed: s = 0.02 R, noise = 0.01)
-----------------------------------------------------------------------------
-Measured at N = 4096, L = 32 R, eps = 0.05, seed 1, 250 taps each, on the
-project's 2-core machine (Dec 2026).  dPhi: bulk Phi rise over the 250 taps;
-disp: mean per-tap |dr| (D); jumps: net per-tap displacement > 0.25 D with
-dz < 0, anywhere (bulk: pre-tap centre in the bulk slab)::
-
-    variant               Phi_0   dPhi   disp 1-100  disp 200-250  jumps (bulk)
-    s=0.02, noise 0       0.561  0.0023    0.0066      0.0039       448 (284)
-      same, cell grid 14  0.559  0.0057    0.0066      0.0041       399 (240)
-      same, cell grid 13  0.562  0.0037    0.0062      0.0035       339 (191)
-    s=0.05, noise 0       0.561  0.0040    0.0059      0.0042       331 (160)
-    s=0.01, noise 0       0.561  0.0086    0.0096      0.0064       675 (362)
-    s=0.02, noise 0.1     0.553  0.0146    0.0136      0.0117       886 (455)
-    s=0.02, noise 0.3     0.554  0.0213    0.0227      0.0203      1351 (678)
-    s=0.02, noise 1.0     0.557  0.0337    0.0396      0.0353      2242 (1000)
-
-(the "cell grid" rows change only the order in which spheres are visited: the
-spread they show, ~+-20% in jumps and a factor 2 in dPhi, is the chaotic
-sample-to-sample scatter of one run.)  Choices and reasons:
-
-* noise = 0.01 (session 4; it was 0): the only target that constrains it
-  without being the jump count is the cage displacement, 0.0038 D per tap
-  in the PRL, and how it evolves.  noise = 0 gives 0.004-0.007 D early but
-  freezes (below): from tap ~2000 the median displacement is exactly 0, so
-  "a displacement that shrinks as Phi grows" and the final-Phi comparison
-  both fail.  noise >= 0.1 raises the displacement 3-10 fold (and the jumps
-  with it).  noise = 0.01 (a random offset inside a ball of 1 % of the step
-  per move) keeps the early displacement (0.0054 D in taps 1-100, 0.0038 D
-  in 101-250) and never freezes: full run N = 4096, eps = 0.05, seed 0
-  (``tapjump simulate --noise 0.01``, 10^4 taps, Dec 2026): mean displacement
-  0.0031, 0.0027, 0.0023, 0.0019, 0.0017 D over taps 251-1000, 1001-2000,
-  2001-4000, 4001-7000, 7001-10000 while bulk Phi rises 0.5520 (tap 0; 0.5511
-  at tap 11) -> 0.5666 -> 0.5725 -> 0.5777 -> 0.5821 -> 0.5849; with
-  inhibition 12 jumps and the same final Phi (one seed).  Its initial packing (the gas settled with
-  the same noise) is looser than noise 0's (Phi_0 0.5520 vs 0.5632), so Phi
-  now rises from Phi_0 instead of first falling 0.5632 -> 0.5566.  It does
-  not reduce the jumps (2497 >= 0.25 D in 10^4 taps, 13 % in taps 1-250):
-  without a freeze the surface and the bulk keep jumping.
-* s = 0.02 R: one fifth of the largest gap the dilation opens between two
-  touching spheres (eps D = 0.1 R at eps = 0.05), so that the collective fall
-  is resolved in several steps per gap.  The results are *not* converged in
-  s (smaller steps compact faster and jump more), so s is a model parameter,
-  stated here, not a numerical detail.
-* The jump count is left where the model puts it: ~350-450 in the first 250
-  taps, several times the PRL's "about 100 in 10^4 taps".  No constant was
-  tuned to reach 100.
-
-Measured behaviour of these choices (Dec 2026, the 2-core machine):
-
-* noise = 0 (``--noise 0``) makes the tap a deterministic map, and the packing becomes its
-  fixed point after 2000-4000 taps at N = 4096 (median per-tap displacement
-  exactly 0, mean ~5e-5 D from a few surface spheres).  It is not jamming:
-  the frozen packing of the full seed-0 run (tap 10000), tapped with exact
-  height order, with s = 0.01 R or with noise 0.01, moves 0.002-0.006 D per
-  tap at once and loosens.  Skipping stable spheres plays no part (disabling it gives
-  bit-identical taps); tolerances 10^4 times tighter give 1e-4 D.
-* The jump count is not converged in s: N = 1024, 16 R floor, 1000 taps, 4
-  seeds: 197 +- 22 (s = 0.02 R), 320 +- 48 (0.01), 385 +- 53 (0.005), 506 +- 71
-  (0.0025, 2 seeds); 62 % of the full run's jumps start within 6 R of the
-  free surface, 0.5 % near the floor.
+Defaults: step s = 0.02 R, noise = 0.01.  The reading decisions, the calibration of s and noise, and what
+the model does and does not reproduce of the paper are in ``docs/simulation.md``.
 """
 
 from __future__ import annotations
@@ -119,8 +56,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tapjump.conventions import PHI_COLUMNS, SIM_JUMP_THRESHOLDS_D, layer_index
 from tapjump.config import Config
+from tapjump.conventions import PHI_COLUMNS, SIM_JUMP_THRESHOLDS_D, layer_index
 from tapjump.errors import ParameterError
 
 from . import _kernels as K

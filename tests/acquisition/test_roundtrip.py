@@ -77,7 +77,7 @@ def test_imagej_rejects_unsupported_dtype(tmp_path):
 
 @pytest.mark.parametrize("axes,shape", [("TZYX", (3, 4, 10, 11)), ("TYX", (3, 10, 11)), ("ZYX", (4, 10, 11))])
 def test_plain_tifffile_imagej_hyperstack(tmp_path, axes, shape):
-    """The exact call quoted in the issue, read back with exact voxels and voxel size."""
+    """A hyperstack from plain ``tifffile.imwrite(..., imagej=True)``, read back with exact voxels and voxel size."""
     dx, dy, dz = 0.4, 0.6, 2.0
     data = np.random.default_rng(1).integers(0, 4000, shape, dtype=np.uint16)
     f = tmp_path / "hyper.tif"

@@ -26,7 +26,7 @@ from tapjump.analysis import voronoi
 D = 600.0
 VOX = (48.0, 24.0, 24.0)
 
-# simulating, rendering and tracking the sequence takes about 30 s on a quiet 2-core machine (the module ~45 s)
+# simulating, rendering and tracking the sequence takes about 30 s on 2 cores (the module ~45 s)
 pytestmark = pytest.mark.slow
 
 
@@ -40,7 +40,7 @@ def tracked(tmp_path_factory):
     from tapjump.tracking import TrackConfig, track
 
     root = tmp_path_factory.mktemp("analysis_e2e")
-    # the scene is pinned to the deterministic tap map (noise 0, the default until session 4): this seed's
+    # the scene is pinned to the deterministic tap map (noise 0): this seed's
     # 8 taps then hold the jumps the jump-statistics assertions need
     run = simulate(SimConfig(n=96, box=8.0, taps=8, eps=0.08, seed=4, noise=0.0, checkpoint_every=100),
                    root / "run", progress=False)
@@ -108,8 +108,7 @@ def test_jump_counts_match_truth_within_sampling_error(pair):
     assert len(jb) >= 3                              # the test has jumps to count
     assert abs(len(ja) - len(jb)) <= np.sqrt(len(jb))
     # the tracker's own catalogue against the true jumps it is scored on (tapjump.validation.score: at least half
-    # of the bead inside the imaged volume); the 0.63 D jump at tap 7 exceeds the linking range (0.6 D)
-    # and is the one missed here
+    # of the bead inside the imaged volume): equal within the Poisson error
     t = tru.positions
     n_true = int((t["jumped"] & (t["visible"] >= 0.5)).sum())
     cat = trk.catalogue[trk.catalogue["d_D"] >= 0.25]

@@ -16,7 +16,7 @@ from tapjump.validation.bench.report import BenchReportConfig
 from tapjump.validation.bench.stress import StressConfig
 from tapjump.validation.bench.track import BenchTrackConfig
 from tapjump.validation.demo import DemoConfig
-from tapjump.validation.paper.run import PaperConfig
+from tapjump.validation.paper.config import PaperConfig
 
 CONFIGS = [TrackConfig, AnalysisConfig, SimConfig, RenderParams, PaperConfig, DemoConfig, BenchTrackConfig,
            StressConfig, BenchReportConfig]

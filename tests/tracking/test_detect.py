@@ -124,8 +124,8 @@ def test_floor_is_found_below_the_fluid():
 @pytest.mark.parametrize("preset", ["realistic", "lowsnr"])
 def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(preset):
     """A realistic or low-SNR render (PSF 12 um laterally, shot + read noise, beads against the wall): the
-    sub-pixel wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone was ~6 um
-    wide, and at low SNR 2.3 px out, which the fit's old 2-pixel acceptance refused)."""
+    sub-pixel wall fit puts the axis and the diameter within 1.5 um (the pixel-edge circle alone is ~6 um
+    wide, and at low SNR 2.3 px out)."""
     from tapjump.simulation.render import RenderParams, Window, render_image
 
     params = RenderParams.preset(preset, container_diameter_um=2400.0, container_axis_yx_um=(1300.0, 1250.0),
@@ -144,8 +144,8 @@ def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(pre
 
 
 def test_wall_refinement_corrects_a_first_circle_three_pixels_out():
-    """At low SNR the pixel-edge circle sat 2.3 px outside a 3000 um wall (3054 um); the sub-pixel fit
-    found 3000.5 um but its old 2-pixel acceptance kept the first circle."""
+    """A first circle 3 px outside the wall (at low SNR the pixel-edge circle can sit 2.3 px out): the
+    sub-pixel fit brings the diameter back to within 2 um."""
     from tapjump.tracking.detect import _refine_wall
 
     from tapjump.simulation.render import RenderParams, Window, render_image

@@ -34,8 +34,8 @@ def test_register_shift_recovers_a_known_stage_shift(shift_um):
 
 def test_register_shift_bounded_search_ignores_the_lattice_period():
     """A square lattice of touching-ish beads: one bead (of nine) moves; the stage did not.  Shifted by one
-    spacing the lattice matches itself on most beads (skimage's unbounded phase_cross_correlation answered
-    (0, 803, 803) um here, and the warm start then linked every bead to its neighbour)."""
+    spacing the lattice matches itself on most beads (skimage's unbounded phase_cross_correlation answers
+    (0, 803, 803) um here, which would make the warm start link every bead to its neighbour)."""
     vox = (24.0, 12.0, 12.0)
     shape = (28, 200, 200)
     c = np.array([[320.0, 400.0 + 800 * i, 400.0 + 800 * j] for i in range(3) for j in range(3)])

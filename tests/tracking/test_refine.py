@@ -116,7 +116,7 @@ def test_image_noise_recovers_a_known_signal_dependent_noise(nz):
 
 def test_adaptive_sweeps_continue_until_the_beads_settle():
     """One Gauss-Newton step per sweep: the adaptive sweeps go on until the centre stops moving (a single bead
-    once stopped after two sweeps, its before/after arrays being views of one buffer)."""
+    included)."""
     c = np.array([[500.0, 650.0, 800.0]])
     shape, origin = (44, 110, 140), (0.0, 0.0, 0.0)
     img = _image(c, [R], shape, origin)
@@ -200,7 +200,7 @@ def test_fit_grid_is_block_means_with_their_grid_and_noise():
 
 
 def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius():
-    from tapjump.tracking.refine import auto_fit_bin
+    from tapjump.tracking.config import auto_fit_bin
 
     assert auto_fit_bin(300.0, (24.0, 12.0, 12.0)) == (2, 4, 4)
     assert auto_fit_bin(300.0, (48.0, 24.0, 24.0)) == (1, 2, 2)

@@ -88,7 +88,7 @@ def test_geometry_propagates_a_decided_sign():
 
 def test_section_in_a_container_whose_glass_rings_the_field(tmp_path):
     """The glass outside a container slightly smaller than the field rings the whole section: filling every
-    hole of the dark mask made the field one disc (1 bead of 97 found), and glass corners gave false discs."""
+    hole of the dark mask would make the field one disc (1 bead of 97 found), and glass corners false discs."""
     rng = np.random.default_rng(7)
     P = RenderParams.preset("section").replace(container_diameter_um=2000.0, container_axis_yx_um=(1230.0, 1230.0))
     plane = P.section_z_um
@@ -135,7 +135,7 @@ def _bilayer_rows(rng, plane, n_taps=4, err_um=0.2):
 
 
 def _noisy_edge(pos):
-    """Floor beads 0 and 1 measured 2 um too close (598 um apart): by the old all-or-nothing rule (|dh| below
+    """Floor beads 0 and 1 measured 2 um too close (598 um apart): by an all-or-nothing rule (|dh| below
     sqrt(4R^2 - s^2) - 1 um) they must differ, an odd cycle with the pocket bead they both touch."""
     pos = pos.copy()
     pos.loc[pos.particle == 1, "x_um"] -= 22.0
@@ -146,8 +146,8 @@ def _noisy_edge(pos):
 
 
 def test_track_signs_survive_a_noise_flipped_edge_and_the_floor_anchors_them():
-    """An odd cycle from one wrong constraint used to send its whole component to each bead's own drift vote
-    (here pure noise: the beads do not move).  Now the weakest constraint is given up, the floor fixes the
+    """An odd cycle from one wrong constraint does not hand its whole component to each bead's own drift vote
+    (here pure noise: the beads do not move): the weakest constraint is given up, the floor fixes the
     global bit and every sign comes out right."""
     from tapjump.tracking.section import resolve_track_signs
 
@@ -266,8 +266,8 @@ def _errors(found, c):
 
 
 def test_the_gap_between_three_touching_discs_is_not_a_bead():
-    """Three equatorial beads whose discs touch enclose a concave gap; filled as if it were a cue it seeded a
-    false bead that pulled the three by 5-8 um."""
+    """Three equatorial beads whose discs touch enclose a concave gap; filled as if it were a cue it would seed a
+    false bead that pulls the three by 5-8 um."""
     a = 601.0
     tri = np.array([[0.0, 0.0], [a, 0.0], [a / 2, a * np.sqrt(3) / 2]]) + [600.0, 600.0]
     centres = np.column_stack([[12.0, -20.0, 5.0], tri])
@@ -280,7 +280,7 @@ def test_the_gap_between_three_touching_discs_is_not_a_bead():
 
 def test_a_cap_beside_a_cue_bead_is_fitted_without_the_cue():
     """A small cap above the plane 280 um from a bead below it (whose disc carries the bright cue): each fit
-    region reaches into the other's disc, and the cue, not in the model, pulled the cap by ~7 um."""
+    region reaches into the other's disc, and the cue, not in the model, would pull a fitted cap by ~7 um."""
     centres = [[-250.0, 900.0, 900.0], [282.0, 900.0, 1180.0]]
     for seed in range(2):
         found, c, _ = _locate(centres, 0.4, seed=seed)

@@ -126,7 +126,9 @@ def reference_render(centres, radii, params, window, *, seed=0):
     import numpy as np
     from scipy import ndimage
 
-    from tapjump.simulation.render import _DTYPES, _image_grid, window_centre_yx
+    from tapjump.simulation.render.model import _image_grid
+    from tapjump.simulation.render.params import _DTYPES
+    from tapjump.simulation.render.window import window_centre_yx
 
     shape, origin, spacing = _image_grid(params, window)
     P = reference_coverage(centres, radii, shape, origin, spacing)
@@ -188,7 +190,8 @@ def run(args) -> int:
     import numba
     import numpy as np
 
-    from tapjump.simulation.render import RenderParams, Window, _image_grid, render_image
+    from tapjump.simulation.render import RenderParams, Window, render_image
+    from tapjump.simulation.render.model import _image_grid
 
     Z, Y, X = args.shape
     base = RenderParams.preset(args.preset)

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from tapjump.config import Config
+from tapjump.validation.bench.track import BenchTrackConfig, bench_track, machine_info
 
 __all__ = ["BenchReportConfig", "run_all", "build_report", "sim_argv", "render_argv"]
 
@@ -92,7 +93,6 @@ def run_all(cfg: BenchReportConfig, *, progress: bool = True) -> Path:
 
     from tapjump.files import atomic_write_text
 
-    from tapjump.validation.bench.track import BenchTrackConfig, bench_track, machine_info
 
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ Status of a case (``status`` column):
 ``tapjump bench stress --out DIR`` writes ``stress.csv``, ``stress.md``,
 ``stress.png`` and ``stress.json`` (the :class:`StressConfig`); ``--quick``
 runs a reduced sweep (also the one the tests run, see
-``tests/validation/test_stress.py``).
+``tests/validation/bench/test_stress.py``).
 """
 
 from __future__ import annotations

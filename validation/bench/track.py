@@ -47,6 +47,7 @@ from pathlib import Path
 from tapjump.config import Config
 from tapjump.conventions import DIAMETER_UM
 from tapjump.tracking.config import FAST as _FAST
+from tapjump.validation.bench.render import fcc_packing
 
 __all__ = ["BenchTrackConfig", "SCENES", "SETTINGS", "trackpy_baseline", "run_tracker", "render_scene",
            "bench_track", "add_arguments", "run"]
@@ -71,12 +72,12 @@ SETTINGS = {
     # sweeps, one warm sweep, no settling sweeps: ~30x fewer voxel evaluations per sweep
     "fast": dict(_FAST),
     "fast, psf given": {**_FAST, "psf_sigma_um": "psf"},
-    "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # session 4's fast setting
+    "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # fast by stride, not block means
     "one warm sweep": {"warm_sweeps": 1},
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
 
-#: trackpy variants: the issue's literal settings and the tuned ones (see :func:`trackpy_baseline`)
+#: trackpy variants: the plain recipe and the tuned one (see :func:`trackpy_baseline`)
 TRACKPY_VARIANTS = ("issue", "tuned")
 
 
@@ -183,7 +184,6 @@ def _synthetic_source(window, params, n_taps: int, seed: int):
     import numpy as np
     import pandas as pd
 
-    from tapjump.validation.bench.render import fcc_packing
 
     D = params.diameter_um
     x0, y0 = window.x_um[0] - D, window.y_um[0] - D
@@ -261,7 +261,7 @@ def _odd(v: float) -> int:
 
 def trackpy_baseline(seq, *, diameter_um: float, variant: str = "tuned", mass_percentile: float = 10.0,
                      search_range_D: float = 0.6):
-    """trackpy 0.7 ``locate`` on the inverted stacks and ``link`` in micrometres, as the tracker issue gives it.
+    """trackpy 0.7 ``locate`` on the inverted stacks and ``link`` in micrometres.
 
     Both variants use diameter = the odd integer nearest D / voxel per axis,
     separation 0.8 D per axis, ``minmass`` = the ``mass_percentile`` of the
@@ -269,11 +269,11 @@ def trackpy_baseline(seq, *, diameter_um: float, variant: str = "tuned", mass_pe
     ``search_range_D`` D in micrometres (memory 3).
 
     ``"issue"``
-        The stack inverted as ``max - image``, trackpy's own band-pass
+        The plain recipe: the stack inverted as ``max - image``, trackpy's own band-pass
         preprocessing (noise size 1, smoothing size = diameter).
     ``"tuned"``
-        The tuning that worked best on the ``realistic`` preset (recall 0.2 ->
-        0.85, RMSE 0.045 -> 0.03 D on one tap): inverted against the fluid
+        The tuning that works best on the ``realistic`` preset (recall 0.85
+        against 0.2, RMSE 0.03 against 0.045 D on one tap): inverted against the fluid
         level, ``clip(p90(image) - image, 0)``, so the fluid is exactly 0;
         padded by diameter/2 + 1 voxels of zeros so beads near the faces
         are not dropped by trackpy's edge margin; no band-pass (it flattens
@@ -391,7 +391,6 @@ def _config_changes(cfg) -> dict:
 def tracker_config(setting: str, render_params):
     """The :class:`tapjump.tracking.TrackConfig` of ``SETTINGS[setting]`` for a scene rendered with ``render_params``."""
     from tapjump.tracking import TrackConfig
-
     from tapjump.tracking.config import preset_changes
 
     changes = dict(SETTINGS[setting])
@@ -526,8 +525,8 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
     import pandas as pd
 
     from tapjump.acquisition import open_sequence
-    from tapjump.files import atomic_write_text
     from tapjump.errors import ParameterError, SequenceError
+    from tapjump.files import atomic_write_text
     from tapjump.simulation.render import RenderParams
 
     out = Path(cfg.out)

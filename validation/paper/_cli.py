@@ -37,7 +37,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _paper(args) -> int:
-    from tapjump.validation.paper.run import PaperConfig, paper
+    from tapjump.validation.paper.config import PaperConfig
+    from tapjump.validation.paper.run import paper
 
     over = {}
     if args.seeds is not None:

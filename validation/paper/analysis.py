@@ -103,10 +103,9 @@ def analyse_run(cfg, path, cache_dir=None) -> dict:
         See the module docstring; also ``phi`` (T + 1,), ``mean_disp_D``
         (T + 1,), ``jumps_025`` (T + 1,) from ``phi.csv``.
     """
+    from tapjump.errors import SequenceError
     from tapjump.simulation.simulator.randomwalk import fit_alpha, random_walk
     from tapjump.simulation.simulator.run import load_run
-
-    from tapjump.errors import SequenceError
 
     path = Path(path)
     run = load_run(path)

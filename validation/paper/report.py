@@ -4,8 +4,8 @@ Everything a sentence of the report states is computed in
 :func:`summarise` and saved in ``DIR/results.json``; the figures
 (``DIR/figures/*.png``, matplotlib Agg) and ``DIR/report.md`` only format it.
 Means over seeds are given with their standard errors
-(:func:`tapjump.validation.paper.run.mean_se`); mode differences with
-:func:`tapjump.validation.paper.run.difference_se`.
+(:func:`tapjump.validation.paper.stats.mean_se`); mode differences with
+:func:`tapjump.validation.paper.stats.difference_se`.
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ import pandas as pd
 
 from tapjump.conventions import DIAMETER_UM
 from tapjump.files import atomic_path, atomic_write_text
-
-from tapjump.validation.paper.run import MODES, PaperConfig, difference_se, mean_se, run_dir, run_status, verdict
+from tapjump.validation.paper.analysis import analyse_run
+from tapjump.validation.paper.config import MODES, PaperConfig, run_dir, run_status
+from tapjump.validation.paper.segment import render_and_track, tracked_displacements
+from tapjump.validation.paper.stats import difference_se, mean_se, verdict
 
 __all__ = ["build_report", "summarise", "gaussian_fit", "phi_table", "final_phi", "PHI_TABLE_TAPS"]
 
@@ -570,8 +572,6 @@ def build_report(cfg: PaperConfig, out, sims: pd.DataFrame, *, progress: bool = 
     """
     from tqdm.auto import tqdm
 
-    from tapjump.validation.paper.analysis import analyse_run
-    from tapjump.validation.paper.segment import render_and_track, tracked_displacements
 
     out = Path(out)
     figs = out / "figures"

@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from tapjump.files import atomic_write_text
 from tapjump.errors import ParameterError
+from tapjump.files import atomic_write_text
 
 __all__ = ["choose_jump", "render_and_track", "tracked_displacements"]
 
@@ -112,7 +112,6 @@ def render_and_track(cfg, out, run_path, *, progress: bool = True) -> dict:
     from tapjump.simulation.render import render_sequence
     from tapjump.simulation.simulator.run import load_run
     from tapjump.tracking import TrackConfig, track
-
     from tapjump.validation.score import score
 
     out = Path(out)

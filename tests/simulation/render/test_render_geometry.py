@@ -9,8 +9,8 @@ import pytest
 from render_helpers import random_packing
 
 from tapjump.simulation.render import _kernels as K
-from tapjump.simulation.render import (RenderParams, Window, _disc_rect_area_np, render_coverage, render_image,
-                               sphere_box_fraction)
+from tapjump.simulation.render import RenderParams, Window, render_coverage, render_image, sphere_box_fraction
+from tapjump.simulation.render.model import _disc_rect_area_np
 
 
 def _slab_volume(zc, R, z0, z1):

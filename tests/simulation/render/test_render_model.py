@@ -9,7 +9,8 @@ import pytest
 from render_helpers import random_packing
 
 from tapjump.simulation.render import _kernels as K
-from tapjump.simulation.render import _GUIDE, _LOGFACT, RenderParams, _poisson_tables, _ziggurat, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
+from tapjump.simulation.render import RenderParams, Window, gaussian_kernel, psf_sigmas_from_optics, render_image
+from tapjump.simulation.render.model import _GUIDE, _LOGFACT, _poisson_tables, _ziggurat
 
 WIN = Window((0.0, 1800.0), (0.0, 1440.0), (0.0, 720.0))
 

@@ -82,8 +82,9 @@ def test_resume_after_interrupt_equals_uninterrupted(tmp_path, interrupted_run):
 
 
 def test_an_interrupt_inside_a_tap_loses_no_row_on_resume(tmp_path, monkeypatch):
-    """The interrupt lands after do_tap advanced the state but before its row was added (seen in a paper run:
-    phi.csv lacked tap 91); the resumed run must still equal the uninterrupted one, every tap present."""
+    """The interrupt lands after do_tap advanced the state but before its row was added (a checkpoint of that
+    state would lose the tap's phi.csv row); the resumed run must still equal the uninterrupted one, every tap
+    present."""
     simulate(_cfg(), tmp_path / "full", progress=False)
     real = runmod.do_tap
 

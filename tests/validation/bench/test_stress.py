@@ -22,7 +22,7 @@ CFG = StressConfig(quick=True)
 QUICK = {c.name: c for c in cases(CFG)}
 GRACEFUL = ("ok", "warned", "refused")
 
-#: Weaknesses found by the sweep (reported to the owners of tracking/ and simulation/).
+#: Known weaknesses of the sweep: case name -> reason, run as strict xfails (empty: none known).
 KNOWN_WEAK: dict = {}
 NO_CRASH_EXCEPT: set = set()
 

@@ -12,8 +12,9 @@ import pandas as pd
 import pytest
 
 from tapjump.errors import ParameterError
-from tapjump.validation.paper.run import (MODES, PaperConfig, difference_se, mean_se, paper, run_dir, run_simulations,
-                              run_status, verdict)
+from tapjump.validation.paper.config import MODES, PaperConfig, run_dir, run_status
+from tapjump.validation.paper.run import paper, run_simulations
+from tapjump.validation.paper.stats import difference_se, mean_se, verdict
 from tapjump.validation.paper.report import final_phi, gaussian_fit
 
 
@@ -100,7 +101,7 @@ def _phi(out, mode, seed) -> pd.DataFrame:
 
 def test_quick_writes_every_output(quick):
     out, seconds = quick
-    assert seconds < 180  # ~15-40 s on the 2-core machine; the PSF estimate alone once took 3 min
+    assert seconds < 180  # ~15-40 s on 2 cores; the segment's tracker is given the PSF (estimating it takes minutes)
     for name in ("report.md", "paper.json", "results.json", "phi_table.csv"):
         assert (out / name).is_file()
     for fig in ("phi", "dx_hist", "trajectory", "jumps", "msd"):
@@ -114,7 +115,7 @@ def test_quick_writes_every_output(quick):
 
 
 def test_runs_ran_in_parallel(quick):
-    """Two workers: the first two runs overlap in time (dask's default batching once ran them one by one)."""
+    """Two workers: the first two runs overlap in time (dask's default batching would run them one by one)."""
     out, _ = quick
     # run.json is written once the initial packing is settled, the checkpoint last (ns file times)
     spans = sorted(((p / "run.json").stat().st_mtime_ns, (p / "checkpoint.npz").stat().st_mtime_ns)
