@@ -18,6 +18,7 @@ import numpy as np
 from scipy import ndimage as ndi
 
 from . import _kernels as K
+from .geometry import Container, Geometry
 
 __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container", "find_floor", "seed_beads",
            "bin_factors", "block_mean", "block_normalised"]
@@ -97,7 +98,7 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
     return Levels(dark, np.maximum(fluid, dark + 1e-6 * max(1.0, float(np.abs(fluid).max()))))
 
 
-def tap_blocks(image, *, radius_um: float, voxel_um, inside=None):
+def tap_blocks(image, geometry: Geometry, *, inside=None):
     """A tap's fluid levels, its normalised block means (:func:`bin_factors`) and its raw level-block means.
 
     One read of the stack gives both block sizes (:func:`~tapjump.tracking._kernels.slice_block_means`)
@@ -108,15 +109,15 @@ def tap_blocks(image, *, radius_um: float, voxel_um, inside=None):
     levels : Levels
         ``fluid_levels(image, inside=inside, block=level_block(...))``.
     coarse : ndarray float32
-        ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``.
+        ``block_normalised(image, levels, bin_factors(R, voxel_um))`` (R, voxel_um: the geometry's).
     means : ndarray (Z, Y // b, X // b) float64 or None
         Per-slice means of whole b x b pixel blocks, b = ``level_block`` (None
         where the levels are taken on single pixels).
     """
 
     img = np.asarray(image)
-    f = bin_factors(radius_um, voxel_um)
-    b = level_block(radius_um, voxel_um)
+    f = bin_factors(geometry.radius_um, geometry.voxel_um)
+    b = level_block(geometry.radius_um, geometry.voxel_um)
     if not (img.ndim == 3 and f[0] == 1 and f[1] == f[2] and b > 1 and min(img.shape[1:]) >= 4 * b):
         lv = fluid_levels(img, inside=inside, block=b)
         return lv, block_normalised(img, lv, f), None
@@ -156,39 +157,22 @@ def block_normalised(image, levels: Levels, factors) -> np.ndarray:
     return out[0] if image.ndim == 2 else out
 
 
-@dataclass
-class Container:
-    """A cylinder wall found in the image: axis (y, x) and inner diameter in micrometres."""
-
-    axis_yx_um: tuple[float, float]
-    diameter_um: float
-
-    def inside(self, shape_yx, origin_yx, voxel_yx, margin_um: float = 0.0) -> np.ndarray:
-        y = origin_yx[0] + voxel_yx[0] * np.arange(shape_yx[0])
-        x = origin_yx[1] + voxel_yx[1] * np.arange(shape_yx[1])
-        r2 = (y[:, None] - self.axis_yx_um[0]) ** 2 + (x[None, :] - self.axis_yx_um[1]) ** 2
-        return r2 < (0.5 * self.diameter_um - margin_um) ** 2
-
-    def to_dict(self) -> dict:
-        return {"kind": "cylinder", "diameter_um": self.diameter_um, "axis_yx_um": list(self.axis_yx_um)}
-
-
-def find_container(image, *, voxel_um, origin_um, min_outside_fraction: float = 0.01,
-                   radius_um: float | None = None) -> Container | None:
+def find_container(image, geometry: Geometry, *, min_outside_fraction: float = 0.01) -> Container | None:
     """Find the container wall: pixels dark in every slice, bounded by a circle.
 
     The glass outside the container is dark at every height, while every
     column inside it crosses fluid somewhere.  The boundary of the always-dark
     region is fitted with a circle (algebraic least squares).  In a single
     section beads are dark too: only dark regions touching the border that
-    survive an opening (a twentieth of the field) and, given ``radius_um``,
-    hold more dark area than two bead sections count as glass.
+    survive an opening (a twentieth of the field) and, where the geometry
+    gives the bead radius, hold more dark area than two bead sections count as glass.
 
     Returns
     -------
     Container or None
         None when no wall is in the field of view (the step is then skipped).
     """
+    voxel_um, origin_um, radius_um = geometry.voxel_um, geometry.origin_um, geometry.radius_um
     img = image[None] if image.ndim == 2 else image
     # the levels from percentiles of 4 x 4 pixel means (per-voxel percentiles of a 240 x 500 x 500 stack took
     # 0.6 s, of a quarter of its voxels 0.1 s per call)
@@ -294,8 +278,11 @@ def _refine_wall(norm, axis_yx, r, *, voxel_um, origin_um, width_px: float = 6.0
     return Container((float(ay), float(ax)), float(2 * rr))
 
 
-def find_floor(norm, inside=None, *, voxel_um, origin_um, fluid_fraction: float = 0.05) -> float | None:
-    """Height (µm) of the container floor: top of the lowest slices that hold no fluid, or None."""
+def find_floor(norm, inside, geometry: Geometry, *, fluid_fraction: float = 0.05) -> float | None:
+    """Height (µm) of the container floor: top of the lowest slices that hold no fluid, or None.
+
+    ``inside`` is the container's interior (Y, X) or None; ``geometry`` gives the slices' heights.
+    """
     if norm.ndim != 3:
         return None
     sel = (lambda sl: sl[inside]) if inside is not None else (lambda sl: sl.ravel())
@@ -305,7 +292,7 @@ def find_floor(norm, inside=None, *, voxel_um, origin_um, fluid_fraction: float 
         k += 1
     if k == 0 or k == len(frac):
         return None
-    return float(origin_um[0] + voxel_um[0] * (k - 0.5))
+    return float(geometry.origin_um[0] + geometry.voxel_um[0] * (k - 0.5))
 
 
 def bin_factors(radius_um: float, voxel_um, px_per_r: float = 8.0) -> tuple[int, ...]:
@@ -356,18 +343,15 @@ def distance_transform(mask, sampling) -> np.ndarray:
     return out[0] if m.ndim == 2 else out
 
 
-def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_fraction: float = 0.35,
-               px_per_r: float | None = 8.0):
+def seed_beads(norm, geometry: Geometry, *, inside=None, min_fraction: float = 0.35, px_per_r: float | None = 8.0):
     """Seed bead centres at the maxima of the distance transform of the dark mask.
 
     Parameters
     ----------
     norm : ndarray (Z, Y, X) or (Y, X)
         Normalised image (fluid ~ 1, beads ~ 0).
-    voxel_um, origin_um : tuple of 3 float
-        Grid geometry, micrometres (for sections the z entries are unused).
-    radius_um : float
-        Nominal bead radius R.
+    geometry : Geometry
+        Its grid (for sections the z entries are unused) and the nominal bead radius R.
     inside : ndarray of bool (Y, X), optional
         Container interior; dark glass outside is not a bead.
     min_fraction : float
@@ -385,8 +369,9 @@ def seed_beads(norm, *, voxel_um, origin_um, radius_um: float, inside=None, min_
         Distance-transform value at each seed (about the apparent radius), micrometres.
     """
     two_d = norm.ndim == 2
-    vox = np.asarray(voxel_um, float)[-norm.ndim:]
-    org = np.asarray(origin_um, float)[-norm.ndim:]
+    radius_um = geometry.radius_um
+    vox = np.asarray(geometry.voxel_um, float)[-norm.ndim:]
+    org = np.asarray(geometry.origin_um, float)[-norm.ndim:]
     if px_per_r is not None:
         f = bin_factors(radius_um, vox, px_per_r)
         if any(b > 1 for b in f):

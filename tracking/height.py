@@ -21,6 +21,7 @@ import math
 import numpy as np
 
 from . import _kernels as K
+from .geometry import Geometry
 from .refine import neighbour_lists
 
 __all__ = ["fit_height", "stack_heights"]
@@ -64,9 +65,12 @@ def fit_height(z_um, r2_um2, *, weights=None):
     return float(z0), (math.sqrt(R2) if R2 > 0 else math.nan)
 
 
-def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um: float, pad_um: float,
-                  step: int = 1):
+def stack_heights(norm, seeds_um, geometry: Geometry, *, sigma_z_um: float, pad_um: float, step: int = 1):
     """Stage 2 for every seed: (z0, y, x, R) from the slice areas r(z) of a normalised stack.
+
+    ``geometry`` gives the stack's grid and the nominal bead radius; ``sigma_z_um``
+    is the axial blur (PSF and voxel) added back to the fitted radius; ``pad_um``
+    how far around a bead its neighbours are looked for.
 
     Slices whose dark area is below 30 % of the bead's largest section, or
     farther than 0.8 R from the current height, are left out (caps are
@@ -85,6 +89,7 @@ def stack_heights(norm, seeds_um, radius_um, *, voxel_um, origin_um, sigma_z_um:
         Slices that entered each fit.
     """
 
+    voxel_um, origin_um, radius_um = geometry.voxel_um, geometry.origin_um, geometry.radius_um
     seeds = np.ascontiguousarray(np.asarray(seeds_um, float).reshape(-1, 3))
     n, nz = len(seeds), norm.shape[0]
     radii = np.full(n, float(radius_um))

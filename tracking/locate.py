@@ -20,7 +20,6 @@ import pandas as pd
 from . import _kernels as K
 from .config import AccuracyWarning, TrackConfig
 from .detect import (
-    Container,
     Levels,
     bin_factors,
     block_mean,
@@ -32,6 +31,7 @@ from .detect import (
     normalise,
     seed_beads,
 )
+from .geometry import Container, Geometry
 from .height import stack_heights
 from .refine import RefineResult, effective_sigmas, fit_grid, image_noise, model_image, refine_stack, wall_darkness
 
@@ -72,12 +72,6 @@ class TapResult:
     levels: object = None           # the tap's Levels (dark and fluid level per slice)
 
 
-def _grid(shape, origin, voxel):
-    lo = np.asarray(origin, float) - 0.5 * np.asarray(voxel, float)
-    hi = lo + np.asarray(shape, float) * np.asarray(voxel, float)
-    return lo, hi
-
-
 def _visible_fraction(centres, radii, lo, hi, inside_fn=None):
     """Fraction of each ball inside the imaged box (axis-separable estimate from Monte Carlo nodes)."""
     rng = np.random.default_rng(12345)
@@ -106,9 +100,12 @@ def _table(res, centres, radii, n_slices, lo, hi):
     return df
 
 
-def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(None, None), n_beads: int = 8,
+def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(None, None), n_beads: int = 8,
                  stride: int = 1):
     """Fit the Gaussian PSF widths (sigma_z, sigma_xy) in µm on the best-visible beads of one stack.
+
+    ``geometry`` gives the stack's grid (its PSF and container are not used: the
+    fits run on a crop around the picked beads, without the wall).
 
     Minimises the summed weighted residual (fixed noise model, so the costs
     compare) of the beads' refinements over the two widths (a quadratic model
@@ -118,9 +115,10 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     :func:`~tapjump.tracking.refine.refine_stack`.
     """
     c, r = np.asarray(centres, float), np.asarray(radii, float)
+    voxel_um, origin_um = geometry.voxel_um, geometry.origin_um
     dz, dy, dx = voxel_um
     # the best-seen beads near the middle of the stack, on a crop around them (each evaluation stays cheap)
-    lo, hi = _grid(image.shape, origin_um, voxel_um)
+    lo, hi = geometry.bounds(image.shape)
     inner = np.all((c - r[:, None] > lo) & (c + r[:, None] < hi), axis=1)
     pool = np.flatnonzero(inner) if inner.sum() >= n_beads else np.arange(len(c))
     mid = 0.5 * (lo + hi)
@@ -130,8 +128,8 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
     k1 = np.minimum(np.ceil((c[pick].max(0) + reach - np.asarray(origin_um)) / np.asarray(voxel_um)).astype(int) + 1,
                     image.shape)
     image = np.ascontiguousarray(image[k0[0]:k1[0], k0[1]:k1[1], k0[2]:k1[2]], np.float64)
-    origin_um = tuple(np.asarray(origin_um) + k0 * np.asarray(voxel_um))
-    clo, chi = _grid(image.shape, origin_um, voxel_um)
+    crop = Geometry(voxel_um, tuple(np.asarray(origin_um) + k0 * np.asarray(voxel_um)))
+    clo, chi = crop.bounds(image.shape)
     near = np.all((c + r[:, None] > clo - reach) & (c - r[:, None] < chi + reach), axis=1)
     active = np.isin(np.flatnonzero(near), pick)  # fit the picked beads; their neighbours stay in the model
     c, r = c[near], r[near]
@@ -142,7 +140,7 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
         # every bead of the crop refitted at these widths: the picked beads' neighbours must not be the
         # stage-2 guesses (stale neighbours bias the widths upwards, ~10 %)
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
-        res = refine_stack(image, c, r, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
+        res = refine_stack(image, c, r, crop.replace(psf_sigma_um=(sz, sxy)),
                            n_sweeps=2, n_iter=4, noise=noise, roi_pad_um=pad, stride=stride, tol=0.0)
         ok = np.isfinite(res.centres).all(axis=1) & np.isfinite(res.radii) & np.isfinite(res.levels).all(axis=1)
         lv0 = np.median(res.levels[ok], axis=0) if ok.any() else res.levels[0]
@@ -151,7 +149,7 @@ def estimate_psf(image, centres, radii, *, voxel_um, origin_um, noise, start=(No
 
     def cost(logs, cc, rr, lv, pad):
         sz, sxy = np.exp(np.clip(logs, log_lo, log_hi))
-        res = refine_stack(image, cc, rr, voxel_um=voxel_um, origin_um=origin_um, psf_sigma_um=(sz, sxy),
+        res = refine_stack(image, cc, rr, crop.replace(psf_sigma_um=(sz, sxy)),
                            n_sweeps=1, n_iter=4, noise=noise, roi_pad_um=pad, active=active, levels=lv,
                            stride=stride, tol=0.0)
         return float(np.nansum((res.rms**2 * res.nvox)[active]))
@@ -196,7 +194,7 @@ MAX_SIGMA_D = 0.001          # the design target for centre errors
 MAX_SATURATED = 1e-3         # fraction of voxels at the top of the range
 
 
-def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=None) -> list[str]:
+def accuracy_warnings(image, beads, geometry: Geometry, *, noise=None) -> list[str]:
     """Warn (:class:`~tapjump.tracking.config.AccuracyWarning`) where the scene limits the centre accuracy.
 
     Checks the bead size in voxels, the PSF width, the beads' own reported
@@ -207,7 +205,8 @@ def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=
     """
     import warnings
 
-    D = 2.0 * radius_um
+    voxel_um, psf_sigma_um = geometry.voxel_um, geometry.psf_sigma_um
+    D = 2.0 * geometry.radius_um
     msgs = []
     px = D / float(max(voxel_um[1], voxel_um[2]))
     if px < MIN_PX_PER_D:
@@ -238,7 +237,7 @@ def accuracy_warnings(image, beads, *, radius_um, voxel_um, psf_sigma_um, noise=
     return msgs
 
 
-def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig, prev: pd.DataFrame | None = None,
+def locate_stack(image, geometry: Geometry, *, config: TrackConfig, prev: pd.DataFrame | None = None,
                  scene: SceneInfo | None = None, levels=None, coarse=None, slice_means=None) -> TapResult:
     """Find and refine every bead of one (Z, Y, X) stack.
 
@@ -249,10 +248,9 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     ----------
     image : ndarray (Z, Y, X)
         One tap, z index 0 lowest.
-    voxel_um, origin_um : tuple of 3 float
-        Grid geometry, micrometres.
-    radius_um : float
-        Nominal bead radius R = D/2, micrometres.
+    geometry : Geometry
+        The stack's grid and the nominal bead radius R = D/2 (its container,
+        PSF and floor are the ``scene``'s: found on the first tap, or given).
     config : TrackConfig
     prev : DataFrame, optional
         Beads of the previous tap (columns of :data:`BEAD_COLUMNS`); enables the warm start.
@@ -262,7 +260,7 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
         This stack's fluid levels (:func:`~tapjump.tracking.detect.fluid_levels` inside
         the scene's container) where the caller has them.
     coarse : ndarray, optional
-        ``block_normalised(image, levels, bin_factors(radius_um, voxel_um))``
+        ``block_normalised(image, levels, bin_factors(R, voxel_um))``
         where the caller has it (the pipeline registers taps on it).
     slice_means : ndarray, optional
         Per-slice means of the level blocks (:func:`~tapjump.tracking.detect.tap_blocks`),
@@ -276,31 +274,35 @@ def locate_stack(image, *, voxel_um, origin_um, radius_um: float, config: TrackC
     if img.ndim != 3:
         raise ValueError("locate_stack needs a (Z, Y, X) stack; single sections go through tapjump.tracking.section")
     cold = prev is None or not config.warm_start or len(prev) == 0
-    tap = _TapContext.prepare(img, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um, config=config,
-                              scene=scene, levels=levels, slice_means=slice_means, cold=cold)
+    tap = _TapContext.prepare(img, geometry, config=config, scene=scene, levels=levels, slice_means=slice_means,
+                              cold=cold)
     return _locate_cold(tap) if cold else _locate_warm(tap, prev, coarse)
 
 
 class _TapContext:
     """What one tap's location needs at every stage: the image, its grid, the scene, levels and timings."""
 
-    def __init__(self, img, voxel_um, origin_um, radius_um, config):
+    def __init__(self, img, geometry: Geometry, config):
         self.clock = time.perf_counter()
         self.timings: dict = {}
-        self.img, self.voxel_um, self.origin_um, self.radius_um, self.config = img, voxel_um, origin_um, radius_um, config
-        self.lo, self.hi = _grid(img.shape, origin_um, voxel_um)
+        self.img, self.geometry, self.config = img, geometry, config
+        self.radius_um = geometry.radius_um
+        self.lo, self.hi = geometry.bounds(img.shape)
         self._grid = None
 
     @classmethod
-    def prepare(cls, img, *, voxel_um, origin_um, radius_um, config, scene, levels, slice_means, cold):
+    def prepare(cls, img, geometry: Geometry, *, config, scene, levels, slice_means, cold):
         """Container, fluid levels, noise, floor and PSF of the tap (the scene's where it has them)."""
-        t = cls(img, voxel_um, origin_um, radius_um, config)
+        if geometry.radius_um is None:
+            raise ValueError("locate_stack needs the bead radius: give Geometry(..., radius_um=R)")
+        t = cls(img, geometry, config)
         if scene is None:
             scene = SceneInfo()
-            scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um)
+            scene.container = find_container(img, geometry)
         t.scene, t.slice_means = scene, slice_means
-        t.inside = (scene.container.inside(img.shape[1:], origin_um[1:], voxel_um[1:], margin_um=0.0)
-                    if scene.container is not None else None)
+        t.geometry = geometry = geometry.replace(container=scene.container)
+        t.inside = geometry.inside(img.shape[1:])
+        voxel_um, radius_um = geometry.voxel_um, geometry.radius_um
         t.levels = fluid_levels(img, inside=t.inside, block=level_block(radius_um, voxel_um)) if levels is None else levels
         # a warm tap needs the normalised image only on block means (the search for unexplained darkness) and
         # around new beads: the full-resolution copy is made only when it is needed
@@ -310,10 +312,10 @@ class _TapContext:
         t.lap("normalise")
         if scene.z_floor_um is None and not scene.floor_searched:
             scene.z_floor_um = find_floor(t.norm if t.norm is not None else normalise(img, t.levels), t.inside,
-                                          voxel_um=voxel_um, origin_um=origin_um)
+                                          geometry)
             scene.floor_searched = True
+        t.geometry = geometry = geometry.replace(z_floor_um=scene.z_floor_um)
         t.psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
-        t.wall = None if scene.container is None else (scene.container.axis_yx_um, scene.container.diameter_um)
         t.sxy0, t.sz0 = effective_sigmas(t.psf or (voxel_um[0], voxel_um[2]), voxel_um)
         # the refinement fits block means of config.fit_bin voxels (made once per tap); stage 2 and the PSF fit
         # sample every step2-th row and column
@@ -326,18 +328,27 @@ class _TapContext:
         self.timings[name] = self.timings.get(name, 0.0) + now - self.clock
         self.clock = now
 
+    def with_psf(self, psf) -> Geometry:
+        """The tap's geometry with the PSF widths ``psf`` (sigma_z, sigma_xy)."""
+        self.geometry = self.geometry.replace(psf_sigma_um=tuple(psf))
+        return self.geometry
+
     def grid(self):
-        """The stack as block means of ``config.fit_bin`` voxels (made once)."""
+        """The stack as block means of ``config.fit_bin`` voxels (made once), with the tap's geometry binned."""
         if self._grid is None:
-            self._grid = fit_grid(self.img, voxel_um=self.voxel_um, origin_um=self.origin_um, noise=self.scene.noise,
-                                  factors=self.config.fit_bin, slice_means=self.slice_means)
+            self._grid = fit_grid(self.img, self.geometry, noise=self.scene.noise, factors=self.config.fit_bin,
+                                  slice_means=self.slice_means)
         return self._grid
+
+    def fit_geometry(self) -> Geometry:
+        """The fit grid's geometry with the tap's current PSF and container."""
+        g = self.grid().geometry
+        return g.replace(psf_sigma_um=self.geometry.psf_sigma_um, container=self.geometry.container)
 
     def refine_kw(self) -> dict:
         """Keyword arguments of :func:`refine_stack` on the fit grid, shared by a warm tap's refits."""
         g, c = self.grid(), self.config
-        return dict(voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=self.scene.psf_sigma_um,
-                    n_iter=c.n_iter, noise=g.noise, wall=self.wall, stride=c.stride, max_sweeps=c.max_sweeps,
+        return dict(n_iter=c.n_iter, noise=g.noise, stride=c.stride, max_sweeps=c.max_sweeps,
                     settle_sigma=c.settle_sigma, max_radius_um=_R_CAP * self.radius_um)
 
     def result(self, beads, mode, **counts) -> TapResult:
@@ -347,30 +358,28 @@ class _TapContext:
 def _locate_cold(t: _TapContext) -> TapResult:
     """Cold tap: seeds from the distance transform, heights from r(z), PSF where unknown, 3D refinement."""
     cfg, R = t.config, t.radius_um
-    seeds, peak = seed_beads(t.norm, voxel_um=t.voxel_um, origin_um=t.origin_um, radius_um=R,
-                             inside=t.inside, min_fraction=cfg.min_visible)
+    seeds, peak = seed_beads(t.norm, t.geometry, inside=t.inside, min_fraction=cfg.min_visible)
     t.lap("seeds")
     if len(seeds) == 0:
         return t.result(pd.DataFrame(columns=BEAD_COLUMNS), "cold")
-    centres, radii, n_slices = stack_heights(t.norm, seeds, R, voxel_um=t.voxel_um, origin_um=t.origin_um,
-                                             sigma_z_um=t.sz0, pad_um=3 * t.sxy0, step=t.step2)
+    centres, radii, n_slices = stack_heights(t.norm, seeds, t.geometry, sigma_z_um=t.sz0, pad_um=3 * t.sxy0,
+                                             step=t.step2)
     t.lap("heights")
     psf = t.psf
     if psf is None:
-        psf = estimate_psf(t.img, centres, radii, voxel_um=t.voxel_um, origin_um=t.origin_um, noise=t.scene.noise,
-                           stride=t.step2)
+        psf = estimate_psf(t.img, centres, radii, t.geometry, noise=t.scene.noise, stride=t.step2)
     t.scene.psf_sigma_um = tuple(psf)
+    t.with_psf(psf)
     t.lap("psf")
     g = t.grid()
-    res = refine_stack(g.image, centres, radii, voxel_um=g.voxel_um, origin_um=g.origin_um, psf_sigma_um=psf,
-                       n_sweeps=cfg.n_sweeps, n_iter=cfg.n_iter, noise=g.noise, wall=t.wall,
-                       stride=cfg.stride, max_sweeps=cfg.max_sweeps, settle_sigma=cfg.settle_sigma,
+    res = refine_stack(g.image, centres, radii, t.fit_geometry(), n_sweeps=cfg.n_sweeps, n_iter=cfg.n_iter,
+                       noise=g.noise, stride=cfg.stride, max_sweeps=cfg.max_sweeps, settle_sigma=cfg.settle_sigma,
                        max_radius_um=_R_CAP * R)
     keep = _plausible(res, R, t.lo, t.hi)
     keep &= _not_duplicate(res, keep, R)
     df = _table(_subset(res, keep), res.centres[keep], res.radii[keep], n_slices[keep], t.lo, t.hi)
     t.lap("refine")
-    accuracy_warnings(t.img, df, radius_um=R, voxel_um=t.voxel_um, psf_sigma_um=psf, noise=t.scene.noise)
+    accuracy_warnings(t.img, df, t.geometry, noise=t.scene.noise)
     return t.result(df, "cold", n_refit=len(seeds))
 
 
@@ -379,16 +388,19 @@ def _locate_warm(t: _TapContext, prev: pd.DataFrame, coarse) -> TapResult:
     c0 = prev[["z_um", "y_um", "x_um"]].to_numpy(float)
     r0 = prev["r_um"].to_numpy(float)
     n_slices = prev["n_slices"].to_numpy()
+    t.with_psf(t.scene.psf_sigma_um)
     kw = t.refine_kw()
-    res = refine_stack(t.grid().image, c0, r0, n_sweeps=t.config.warm_sweeps, levels=_prev_levels(prev), **kw)
+    fgeo = t.fit_geometry()
+    res = refine_stack(t.grid().image, c0, r0, fgeo, n_sweeps=t.config.warm_sweeps, levels=_prev_levels(prev), **kw)
     n_refit = len(c0)
     t.lap("warm_refine")
     # a bead's own previous residual is its reference: beads cut by a face or against the wall fit worse than
     # the median on every tap, and judged against the median alone they were dropped and re-detected each tap
     chi_prev = prev["chi"].to_numpy(float) if "chi" in prev.columns else np.full(len(c0), np.nan)
-    res, n_refit, ok = _refit_suspicious(t, res, c0, chi_prev, n_refit, kw)
-    res, n_slices, n_lost, n_refit = _drop_lost(t, res, c0, n_slices, ok, n_refit, kw)
-    res, n_slices, n_new, n_refit, regions, owner, fitted = _add_unexplained(t, res, n_slices, n_refit, coarse, kw)
+    res, n_refit, ok = _refit_suspicious(t, res, c0, chi_prev, n_refit, fgeo, kw)
+    res, n_slices, n_lost, n_refit = _drop_lost(t, res, c0, n_slices, ok, n_refit, fgeo, kw)
+    res, n_slices, n_new, n_refit, regions, owner, fitted = _add_unexplained(t, res, n_slices, n_refit, coarse, fgeo,
+                                                                             kw)
     _remember_ghosts(t, regions, owner, fitted)
     df = _table(res, res.centres, res.radii, n_slices, t.lo, t.hi)
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
@@ -412,7 +424,7 @@ def _judge(t: _TapContext, r, c0, chi_prev):
     return _plausible(r, t.radius_um, t.lo, t.hi), r.rms**2 > allow2 * ref**2, moved, r.rms > cfg.lost_chi * ref
 
 
-def _refit_suspicious(t: _TapContext, res, c0, chi_prev, n_refit, kw):
+def _refit_suspicious(t: _TapContext, res, c0, chi_prev, n_refit, fgeo, kw):
     """Refit the implausible, poorly fitting or moved beads with their neighbours; return the fits to keep."""
     R = t.radius_um
     plausible, misfit, moved, poor = _judge(t, res, c0, chi_prev)
@@ -425,8 +437,8 @@ def _refit_suspicious(t: _TapContext, res, c0, chi_prev, n_refit, kw):
         near = _around(np.where(plausible[:, None], res.centres, c0), suspicious, 2.2 * R)
         stay = np.flatnonzero(plausible)
         sub = _subset(res, stay)
-        res2 = refine_stack(t.grid().image, sub.centres, sub.radii, n_sweeps=2, active=near[stay], levels=sub.levels,
-                            **kw)
+        res2 = refine_stack(t.grid().image, sub.centres, sub.radii, fgeo, n_sweeps=2, active=near[stay],
+                            levels=sub.levels, **kw)
         _keep_frozen_stats(res2, sub, near[stay])
         res = _merge(res, res2, stay)
         n_refit += int(near[stay].sum())
@@ -436,7 +448,7 @@ def _refit_suspicious(t: _TapContext, res, c0, chi_prev, n_refit, kw):
     return res, n_refit, ok
 
 
-def _drop_lost(t: _TapContext, res, c0, n_slices, ok, n_refit, kw):
+def _drop_lost(t: _TapContext, res, c0, n_slices, ok, n_refit, fgeo, kw):
     """Drop the lost beads (jumped or left) and refit the kept beads beside them without their ball."""
     R = t.radius_um
     n_lost = int((~ok).sum())
@@ -449,8 +461,8 @@ def _drop_lost(t: _TapContext, res, c0, n_slices, ok, n_refit, kw):
         n_kept = len(res.centres)
         near = _around(np.vstack([res.centres, gone]), np.arange(n_kept + len(gone)) >= n_kept, 2.2 * R)[:n_kept]
         if near.any():
-            res4 = refine_stack(t.grid().image, res.centres, res.radii, n_sweeps=2, active=near, levels=res.levels,
-                                **kw)
+            res4 = refine_stack(t.grid().image, res.centres, res.radii, fgeo, n_sweeps=2, active=near,
+                                levels=res.levels, **kw)
             _keep_frozen_stats(res4, res, near)
             n_refit += int(near.sum())
             keep = _plausible(res4, R, t.lo, t.hi)
@@ -460,13 +472,12 @@ def _drop_lost(t: _TapContext, res, c0, n_slices, ok, n_refit, kw):
     return res, n_slices, n_lost, n_refit
 
 
-def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, kw):
+def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, fgeo, kw):
     """Seed and fit new beads where the image is dark and the model of the kept beads is not."""
     cfg, R, img, lv = t.config, t.radius_um, t.img, t.levels
     psf = t.scene.psf_sigma_um
-    seeds, owner, regions, seen = _unexplained_seeds(
-        img, lv, t.inside, res.centres, res.radii, voxel_um=t.voxel_um, origin_um=t.origin_um, radius_um=R,
-        psf_sigma_um=psf, wall=t.wall, min_fraction=cfg.min_visible, ghosts=t.scene.ghosts, coarse=coarse)
+    seeds, owner, regions, seen = _unexplained_seeds(img, lv, t.inside, res.centres, res.radii, t.geometry,
+                                                     min_fraction=cfg.min_visible, ghosts=t.scene.ghosts, coarse=coarse)
     t.scene.ghosts = list(seen)
     t.lap("unexplained")
     n_new = len(seeds)
@@ -475,9 +486,8 @@ def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, kw):
         return res, n_slices, n_new, n_refit, regions, owner, fitted
     fimg = t.grid().image
     norm = normalise(img, lv)
-    sxy, sz = effective_sigmas(psf, t.voxel_um)
-    new_c, new_r, new_ns = stack_heights(norm, seeds, R, voxel_um=t.voxel_um, origin_um=t.origin_um,
-                                         sigma_z_um=sz, pad_um=3 * sxy, step=t.step2)
+    sxy, sz = effective_sigmas(psf, t.geometry.voxel_um)
+    new_c, new_r, new_ns = stack_heights(norm, seeds, t.geometry, sigma_z_um=sz, pad_um=3 * sxy, step=t.step2)
     centres = np.vstack([res.centres, new_c])
     radii = np.concatenate([res.radii, new_r])
     n_slices = np.concatenate([n_slices, new_ns])
@@ -488,7 +498,7 @@ def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, kw):
     levels = np.vstack([res.levels, lv_new])
     # first the new beads alone (neighbours frozen): seeds that do not converge to a bead (a sliver cut by
     # a face, re-seeded every tap) are dropped before they can pull their neighbours' fits
-    res_new = refine_stack(fimg, centres, radii, n_sweeps=1, active=focus, levels=levels,
+    res_new = refine_stack(fimg, centres, radii, fgeo, n_sweeps=1, active=focus, levels=levels,
                            **{**kw, "max_sweeps": None})
     n_refit += n_new
     keep = ~focus | _plausible(res_new, R, t.lo, t.hi)
@@ -500,7 +510,7 @@ def _add_unexplained(t: _TapContext, res, n_slices, n_refit, coarse, kw):
     base = _subset(_pad(res, n_new), keep)
     if focus.any():
         near = _around(centres, focus, 2.2 * R)
-        res3 = refine_stack(fimg, centres, radii, n_sweeps=cfg.n_sweeps, active=near, levels=levels, **kw)
+        res3 = refine_stack(fimg, centres, radii, fgeo, n_sweeps=cfg.n_sweeps, active=near, levels=levels, **kw)
         _keep_frozen_stats(res3, base, near)
         res = res3
         n_refit += int(near.sum())
@@ -580,13 +590,12 @@ def _prev_levels(prev):
     return prev[cols].to_numpy(float) if all(c in prev for c in cols) else None
 
 
-def _unexplained_mask(norm, centres, radii, *, voxel_um, origin_um, psf_sigma_um, wall, dark_max=0.5,
-                      explained_min=0.1):
+def _unexplained_mask(norm, centres, radii, geometry: Geometry, dark_max=0.5, explained_min=0.1):
     """``(norm < dark_max) & (model_image(...) < explained_min)`` without rendering the whole model."""
-
-    sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
-    org = np.asarray(origin_um, np.float64)
-    vox = np.asarray(voxel_um, np.float64)
+    wall = geometry.wall
+    sxy, sz = effective_sigmas(geometry.psf_sigma_um, geometry.voxel_um)
+    org = np.asarray(geometry.origin_um, np.float64)
+    vox = np.asarray(geometry.voxel_um, np.float64)
     wd = (np.zeros((0, 0)) if wall is None else
           np.ascontiguousarray(wall_darkness(norm.shape[1:], org[1:], vox[1:], wall, sxy), np.float64))
     out = np.empty(norm.shape, np.bool_)
@@ -597,11 +606,12 @@ def _unexplained_mask(norm, centres, radii, *, voxel_um, origin_um, psf_sigma_um
     return out
 
 
-def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_um, radius_um, psf_sigma_um, wall,
-                       min_fraction, ghosts=(), coarse=None):
+def _unexplained_seeds(img, levels, inside, centres, radii, geometry: Geometry, *, min_fraction, ghosts=(),
+                       coarse=None):
     """Seeds in dark regions the model of the kept beads does not explain.
 
     ``img`` is the raw stack and ``levels`` its :class:`~tapjump.tracking.detect.Levels`;
+    ``geometry`` its grid with the bead radius, the PSF and the container;
     the normalised image is formed on block means and inside the regions' boxes only.
 
     The search runs on block means (:func:`~tapjump.tracking.detect.bin_factors`, ~8
@@ -631,12 +641,14 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
     from scipy.spatial import cKDTree
 
 
-    vox = np.asarray(voxel_um, float)
-    org = np.asarray(origin_um, float)
+    radius_um = geometry.radius_um
+    vox = np.asarray(geometry.voxel_um, float)
+    org = np.asarray(geometry.origin_um, float)
     f = np.asarray(bin_factors(radius_um, vox), int)
-    vb, ob = vox * f, org + 0.5 * (f - 1) * vox
+    blocks = geometry.binned(f)
+    vb, ob = np.asarray(blocks.voxel_um), np.asarray(blocks.origin_um)
     nb = block_normalised(img, levels, f) if coarse is None else coarse
-    U = _unexplained_mask(nb, centres, radii, voxel_um=vb, origin_um=ob, psf_sigma_um=psf_sigma_um, wall=wall)
+    U = _unexplained_mask(nb, centres, radii, blocks)
     if inside is not None:
         U &= (block_mean(np.asarray(inside, np.float32), f[1:]) > 0.999)[None]
     bead_um3 = (4 / 3) * math.pi * radius_um**3
@@ -670,13 +682,12 @@ def _unexplained_seeds(img, levels, inside, centres, radii, *, voxel_um, origin_
         k0 = np.maximum((np.array([s.start for s in sl]) + lo_b) * f - pad, 0)
         k1 = np.minimum((np.array([s.stop for s in sl]) + lo_b) * f + pad, img.shape)
         box = tuple(slice(a, b) for a, b in zip(k0, k1))
-        o_box = tuple(org + k0 * vox)
-        Pbox = model_image(tuple(k1 - k0), centres, radii, voxel_um=voxel_um, origin_um=o_box,
-                           psf_sigma_um=psf_sigma_um, wall=wall)
+        box_geometry = geometry.replace(origin_um=tuple(org + k0 * vox))
+        Pbox = model_image(tuple(k1 - k0), centres, radii, box_geometry)
         nbox = normalise(img[box], Levels(levels.dark[box[0]], levels.fluid[box[0]]))
         sub = np.where(Pbox < 0.5, nbox, 1.0).astype(np.float32)
-        seeds, _ = seed_beads(sub, voxel_um=voxel_um, origin_um=o_box, radius_um=radius_um,
-                              inside=None if inside is None else inside[box[1:]], min_fraction=min_fraction)
+        seeds, _ = seed_beads(sub, box_geometry, inside=None if inside is None else inside[box[1:]],
+                              min_fraction=min_fraction)
         regions.append((centroid, float(sizes[k]), len(seeds) > 0))
         found.extend(seeds)
         owner.extend([len(regions) - 1] * len(seeds))
@@ -723,9 +734,8 @@ def _subset(res, keep):
 
 def _plausible(res, radius_um, lo, hi):
     """Fits that converged to a bead: finite, radius within 25 % of nominal, part of it inside the volume
-    (centre less than 0.9 R outside it: a bead cut by a face darkens its neighbours' fit regions, and dropped
-    from the model it left their fits 1-6 um off on the ``realistic`` bench scene once the fits used block
-    means; such beads are reported with ``edge`` set and their small ``visible`` fraction), located
+    (centre less than 0.9 R outside it: a bead cut by a face darkens its neighbours' fit regions, and left out
+    of the model it pulls their block-mean fits 1-6 um off on the ``realistic`` bench scene; such beads are reported with ``edge`` set and their small ``visible`` fraction), located
     to better than 0.1 R (a bead at SNR 1.2 is located to ~0.006 R), and darker than the fluid by more than
     10 standard errors of that contrast (a blob of noise in an empty stack fitted b0 = -0.4 ADU, sigma 0.09 R;
     a bead at SNR 1.2 has ~100)."""

@@ -24,7 +24,8 @@ from tapjump.errors import ParameterError, SequenceError
 from tapjump.files import atomic_path, atomic_write_text
 
 from .config import TrackConfig
-from .detect import Container, bin_factors, tap_blocks
+from .detect import bin_factors, tap_blocks
+from .geometry import Container, Geometry
 from .jumps import catalogue_jumps
 from .link import link_taps, phase_spectrum, register_shift
 from .locate import BEAD_COLUMNS, SceneInfo, locate_stack
@@ -240,6 +241,7 @@ class _BlockRunner:
 
     def __init__(self, seq, parts, config, radius):
         self.seq, self.parts, self.config, self.radius = seq, parts, config, radius
+        self.geometry = Geometry(seq.voxel_um, seq.origin_um, radius)
         self.prev = None
         self.prev_spec = None
         self.prev_index = None
@@ -279,9 +281,8 @@ class _BlockRunner:
             if np.any(np.abs(shift) > 0.5 * np.asarray(seq.voxel_um)):
                 use_prev = self.prev.copy()
                 use_prev[["z_um", "y_um", "x_um"]] += shift
-        res = locate_stack(img, voxel_um=seq.voxel_um, origin_um=seq.origin_um, radius_um=self.radius,
-                           config=self.config, prev=use_prev, scene=self.scene if self.scene_ready else None,
-                           levels=lv, coarse=norm, slice_means=means)
+        res = locate_stack(img, self.geometry, config=self.config, prev=use_prev,
+                           scene=self.scene if self.scene_ready else None, levels=lv, coarse=norm, slice_means=means)
         if spec is None and self.config.warm_start:
             # a first (cold) tap: its spectrum for the next tap, made as a resumed run rebuilds it (with the
             # container the tap found)
@@ -304,8 +305,7 @@ class _BlockRunner:
         f = bin_factors(self.radius, self.seq.voxel_um)
         self._coarse_voxel = tuple(float(v) * b for v, b in zip(self.seq.voxel_um, f))
         c = self.scene.container if self.scene is not None else None
-        inside = None if c is None else c.inside(img.shape[1:], self.seq.origin_um[1:], self.seq.voxel_um[1:])
-        return tap_blocks(img, radius_um=self.radius, voxel_um=self.seq.voxel_um, inside=inside)
+        return tap_blocks(img, self.geometry, inside=self.geometry.replace(container=c).inside(img.shape[1:]))
 
     def _save(self, part, tap, res, shift, t0, read_s=0.0):
         """Write one finished tap (beads and its record) atomically; returns the record."""
@@ -325,8 +325,7 @@ class _BlockRunner:
 
     def _section(self, i, tap, img, part, t0, read_s=0.0):
 
-        res = locate_section(img, voxel_um=self.seq.voxel_um, origin_um=self.seq.origin_um, radius_um=self.radius,
-                             config=self.config, scene=self.scene if self.scene_ready else None)
+        res = locate_section(img, self.geometry, config=self.config, scene=self.scene if self.scene_ready else None)
         info = self._save(part, tap, res, np.zeros(3), t0, read_s)
         self.prev, self.prev_spec, self.prev_index = res.beads, None, i
         return info

@@ -20,6 +20,7 @@ import numpy as np
 
 from . import _kernels as K
 from .detect import block_mean
+from .geometry import Geometry
 
 __all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "colour_classes", "model_image", "image_noise",
            "wall_darkness", "FitGrid", "fit_grid"]
@@ -33,8 +34,9 @@ class FitGrid:
     ----------
     image : ndarray (Z, Y, X)
         Voxels (or block means) fitted.
-    voxel_um, origin_um : tuple of 3 float
-        Their size and the centre of element (0, 0, 0), micrometres.
+    geometry : Geometry
+        Their grid (element size and the centre of element (0, 0, 0)) with the
+        image's bead radius, PSF and container.
     noise : (float, float)
         Variance model ``v0 + v1 (I - a)`` of one element, ADU^2.
     factors : tuple of 3 int
@@ -42,30 +44,29 @@ class FitGrid:
     """
 
     image: np.ndarray
-    voxel_um: tuple
-    origin_um: tuple
+    geometry: Geometry
     noise: tuple
     factors: tuple = (1, 1, 1)
 
 
-def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_means=None) -> FitGrid:
+def fit_grid(image, geometry: Geometry, *, noise, factors=(1, 1, 1), slice_means=None) -> FitGrid:
     """The stack as block means of ``factors`` voxels, with the grid and the noise that go with them.
 
     A fit on block means keeps every photon (the variance of a mean of ``n``
     voxels is the voxel variance over ``n``) and costs ``n`` times fewer voxel
     evaluations; the block integration widens the blur the model sees by
     ``d^2 / 12`` per axis (:func:`effective_sigmas` of the block size), which
-    the model takes in as it does a voxel's.  On the ``realistic`` scene with
-    (2, 4, 4) blocks the centre errors were 1.2x those of a fit on every voxel
-    at 1/29 of its time, where fitting every 4th row and column (``stride`` 4)
-    gave 3.5x (``/work/lead/s5/bin_exp.py``, 2026-12-13).  Only whole blocks are
+    the model takes in as it does a voxel's.  On the ``realistic`` scene
+    (2, 4, 4) blocks give centre errors 1.2x those of a fit on every voxel at
+    1/29 of its time, where fitting every 4th row and column (``stride`` 4)
+    gives 3.5x (docs/tracking.md).  Only whole blocks are
     kept (a partial block at a far face would not sit at its nominal centre).
 
     Parameters
     ----------
     image : ndarray (Z, Y, X)
-    voxel_um, origin_um : sequence of 3 float
-        Grid of ``image``, micrometres.
+    geometry : Geometry
+        Geometry of ``image``.
     noise : (float, float)
         Voxel variance model (v0, v1), ADU^2.
     factors : sequence of 3 int
@@ -82,10 +83,8 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_mean
 
     img = np.asarray(image)
     f = np.array([max(1, min(int(b), int(n))) for b, n in zip(factors, img.shape)], int)
-    vox = np.asarray(voxel_um, float)
-    org = np.asarray(origin_um, float)
     if np.all(f == 1):
-        return FitGrid(img, tuple(vox), tuple(org), (float(noise[0]), float(noise[1])))
+        return FitGrid(img, geometry, (float(noise[0]), float(noise[1])))
     shp = (np.asarray(img.shape) // f) * f
     if (slice_means is not None and f[1] == f[2]
             and slice_means.shape == (img.shape[0], img.shape[1] // f[1], img.shape[2] // f[2])):
@@ -94,8 +93,7 @@ def fit_grid(image, *, voxel_um, origin_um, noise, factors=(1, 1, 1), slice_mean
     else:
         img = block_mean(img[:shp[0], :shp[1], :shp[2]], tuple(f))
     n = float(np.prod(f))
-    return FitGrid(img, tuple(vox * f), tuple(org + 0.5 * (f - 1) * vox), (float(noise[0]) / n, float(noise[1]) / n),
-                   tuple(int(b) for b in f))
+    return FitGrid(img, geometry.binned(f), (float(noise[0]) / n, float(noise[1]) / n), tuple(int(b) for b in f))
 
 
 def effective_sigmas(psf_sigma_um, voxel_um) -> tuple[float, float]:
@@ -301,9 +299,8 @@ def _fit_noise(lv, rs, factor):
     return max(float(v0), 1e-6 * max(ys)), float(v1)
 
 
-def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
-                 n_sweeps: int = 3, n_iter: int = 8, fit_radius: bool = True, levels=None,
-                 active=None, noise=None, roi_pad_um: float | None = None, wall=None, free=None,
+def refine_stack(image, centres_um, radii_um, geometry: Geometry, *, n_sweeps: int = 3, n_iter: int = 8,
+                 fit_radius: bool = True, levels=None, active=None, noise=None, roi_pad_um: float | None = None, free=None,
                  inner_exclusion: float = 0.0, stride: int = 1, tol: float = 1.0, max_sweeps: int | None = None,
                  settle_sigma: float = 0.0, max_radius_um: float | None = None,
                  gauss_seidel: bool = True) -> RefineResult:
@@ -317,12 +314,10 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         Starting (z, y, x) centres in micrometres, image frame.
     radii_um : array (N,)
         Starting radii in micrometres.
-    voxel_um : (dz, dy, dx)
-        Voxel size in micrometres.
-    origin_um : (z, y, x)
-        Centre of voxel (0, 0, 0) in micrometres.
-    psf_sigma_um : (sigma_z, sigma_xy)
-        Gaussian PSF widths in micrometres (voxel integration is added).
+    geometry : Geometry
+        The image's grid, its PSF widths (the voxel integration is added) and
+        its container (the dark glass outside the wall is part of the model,
+        so beads touching the wall are not pulled towards it).
     n_sweeps : int
         Jacobi sweeps over the beads (neighbours updated between sweeps).
     max_sweeps : int, optional
@@ -351,9 +346,6 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
         padded by each axis' own blur fits 23 % fewer voxels but tripled the
         z error on face-cut beads of the ``realistic`` bench scene, 0.00047
         -> 0.0013 D: the fluid voxels beside a bead pin its level gradients.)
-    wall : (axis_yx_um, diameter_um), optional
-        The container: the dark glass outside it is part of the model, so beads
-        touching the wall are not pulled towards it.
     free : sequence of 9 bool, optional
         Which of (z, y, x, R, a, b0, bz, by, bx) are fitted; overrides ``fit_radius``.
     inner_exclusion : float
@@ -392,9 +384,10 @@ def refine_stack(image, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 
     centres = np.ascontiguousarray(np.asarray(centres_um, np.float64).reshape(-1, 3))
     radii = np.ascontiguousarray(np.asarray(radii_um, np.float64).reshape(-1))
     n = len(centres)
-    origin = np.asarray(origin_um, np.float64)
-    voxel = np.asarray(voxel_um, np.float64)
-    sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
+    origin = np.asarray(geometry.origin_um, np.float64)
+    voxel = np.asarray(geometry.voxel_um, np.float64)
+    sxy, sz = effective_sigmas(geometry.psf_sigma_um, geometry.voxel_um)
+    wall = geometry.wall
     if roi_pad_um is None:
         pad_z = pad_xy = 3.5 * max(sxy, sz) + 0.5 * float(max(voxel))
     else:
@@ -481,11 +474,14 @@ def wall_darkness(shape_yx, origin_yx, voxel_yx, wall, sigma_xy_um) -> np.ndarra
     return 0.5 * erfc((0.5 * diameter - rho) / (np.sqrt(2.0) * max(sigma_xy_um, 1e-9)))
 
 
-def model_image(shape, centres_um, radii_um, *, voxel_um, origin_um=(0.0, 0.0, 0.0), psf_sigma_um=(0.0, 0.0),
-                wall=None):
-    """Dark-fraction image sum_j m_j of the model (1 inside beads, 0 in the fluid), plus the wall's glass."""
+def model_image(shape, centres_um, radii_um, geometry: Geometry):
+    """Dark-fraction image sum_j m_j of the model (1 inside beads, 0 in the fluid), plus the wall's glass.
 
-    sxy, sz = effective_sigmas(psf_sigma_um, voxel_um)
+    ``geometry`` gives the grid, the PSF widths and the container wall (None: no glass).
+    """
+    voxel_um, origin_um, wall = geometry.voxel_um, geometry.origin_um, geometry.wall
+
+    sxy, sz = effective_sigmas(geometry.psf_sigma_um, voxel_um)
     out = np.zeros(tuple(int(s) for s in shape), np.float64)
     if wall is not None:
         out += wall_darkness(out.shape[1:], origin_um[1:], voxel_um[1:], wall, sxy)[None]

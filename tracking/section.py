@@ -50,6 +50,7 @@ from scipy import ndimage as ndi
 
 from .config import TrackConfig
 from .detect import find_container, fluid_levels, normalise, seed_beads
+from .geometry import Geometry
 from .locate import BEAD_COLUMNS, SceneInfo, TapResult, _visible_fraction
 from .refine import image_noise, refine_stack
 
@@ -132,20 +133,17 @@ def resolve_signs(h_abs, yx, cue, cue_sigma, radius_um, *, threshold=_CUE_THRESH
     return sign, source
 
 
-def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: TrackConfig,
-                   prev: pd.DataFrame | None = None, scene: SceneInfo | None = None) -> TapResult:
+def locate_section(image, geometry: Geometry, *, config: TrackConfig, prev: pd.DataFrame | None = None,
+                   scene: SceneInfo | None = None) -> TapResult:
     """Find every bead cut by one horizontal section and its height from its apparent radius.
 
     Parameters
     ----------
     image : ndarray (Y, X)
         The section.
-    voxel_um : (dz, dy, dx)
-        Pixel size (dz unused), micrometres.
-    origin_um : (z, y, x)
-        z is the height of the section plane; (y, x) the centre of pixel (0, 0).
-    radius_um : float
-        Nominal bead radius R.
+    geometry : Geometry
+        Pixel size (dz unused), the origin (z: the height of the section plane; (y, x): the centre of
+        pixel (0, 0)) and the nominal bead radius R, micrometres.
     config : TrackConfig
         ``psf_sigma_um`` should be given (sigma_z, sigma_xy); else (2 dx, dx) is assumed.
     prev : DataFrame, optional
@@ -157,12 +155,12 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
     img = np.asarray(image, np.float64)
     if img.ndim != 2:
         raise ValueError("locate_section needs a (Y, X) section")
+    voxel_um, origin_um, radius_um = geometry.voxel_um, geometry.origin_um, geometry.radius_um
     plane = float(origin_um[0])
     scene = scene or SceneInfo()
     if scene.container is None:
-        scene.container = find_container(img, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um)
-    inside = (scene.container.inside(img.shape, origin_um[1:], voxel_um[1:]) if scene.container is not None
-              else None)
+        scene.container = find_container(img, geometry)
+    inside = geometry.replace(container=scene.container).inside(img.shape)
     lv = fluid_levels(img, inside=inside)
     norm = normalise(img, lv)
     if scene.noise is None:
@@ -188,8 +186,7 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
         mask = mask | small[holes]
     dark = mask
     filled = np.where(dark, 0.0, 1.0).astype(np.float32)
-    seeds, peak = seed_beads(filled, voxel_um=voxel_um, origin_um=origin_um, radius_um=radius_um,
-                             min_fraction=0.15, inside=inside)
+    seeds, peak = seed_beads(filled, geometry, min_fraction=0.15, inside=inside)
     mode = "cold"
     if len(seeds) == 0:
         return TapResult(pd.DataFrame(columns=SECTION_COLUMNS), mode, scene=scene)
@@ -197,11 +194,11 @@ def locate_section(image, *, voxel_um, origin_um, radius_um: float, config: Trac
     h0 = np.sqrt(radius_um**2 - r_app**2)
     centres = np.column_stack([plane + h0, seeds[:, 0], seeds[:, 1]])
     radii = np.full(len(seeds), float(radius_um))
-    vox = _section_voxel(voxel_um)
-    org = (plane, origin_um[1], origin_um[2])
-    kw = dict(voxel_um=vox, origin_um=org, psf_sigma_um=psf, noise=scene.noise, free=_FREE, inner_exclusion=_INNER)
-    res = refine_stack(img[None], centres, radii, n_sweeps=config.n_sweeps, n_iter=config.n_iter,
-                       levels=None, **kw)
+    # the plane's fit: one slice at the plane, no wall in the model (the glass is kept out by the centre test below)
+    plane_geometry = Geometry(_section_voxel(voxel_um), (plane, origin_um[1], origin_um[2]), radius_um,
+                              psf_sigma_um=psf)
+    res = refine_stack(img[None], centres, radii, plane_geometry, n_sweeps=config.n_sweeps, n_iter=config.n_iter,
+                       levels=None, noise=scene.noise, free=_FREE, inner_exclusion=_INNER)
     h_abs = np.abs(res.centres[:, 0] - plane)
     ok = np.all(np.isfinite(res.centres), axis=1) & (h_abs < radius_um) & (res.nvox > 0)
     # a bead, not the container's glass: located to 0.1 R and its centre inside the wall (the glass outside a

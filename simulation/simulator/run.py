@@ -78,7 +78,7 @@ MODEL_CHOICES = {
                     "deterministic map that freezes after 2000-4000 taps (median displacement exactly 0), "
                     "0.01 keeps the packing moving with the PRL's early displacement, while any noise >= 0.1 "
                     "makes the per-tap displacement 3-10x the PRL's 0.0038 D; the jump count was not "
-                    "tuned (see tapjump.simulation.simulator.tap docstring for the measured table)"),
+                    "tuned (docs/simulation.md gives the measured table)"),
 }
 
 

@@ -10,6 +10,7 @@ import tapjump.acquisition as aq
 from tapjump.analysis import gallery as gal
 from tapjump.analysis.jumpstats import threshold_jumps
 from tapjump.tracking.refine import model_image
+from tapjump.tracking.geometry import Geometry
 
 VOX = (24.0, 24.0, 24.0)
 SHAPE = (40, 80, 80)
@@ -26,8 +27,8 @@ def scene(tmp_path_factory):
 
     def images():
         for c in traj:
-            f = np.clip(1 - model_image(SHAPE, c[:, ::-1], np.full(len(c), D / 2), voxel_um=VOX,
-                                        psf_sigma_um=(24.0, 12.0)), 0, 1)
+            P = model_image(SHAPE, c[:, ::-1], np.full(len(c), D / 2), Geometry(VOX, psf_sigma_um=(24.0, 12.0)))
+            f = np.clip(1 - P, 0, 1)
             yield (100.0 + 200.0 * f).astype(np.float32)
 
     path = aq.write_sequence(tmp_path_factory.mktemp("gal") / "seq", images(), taps=range(3), voxel_um=VOX,

@@ -11,10 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage as ndi
 
-from tapjump.tracking.detect import (Container, Levels, block_mean, block_normalised, distance_transform, find_container,
+from tapjump.tracking.detect import (Levels, block_mean, block_normalised, distance_transform, find_container,
                              find_floor, fluid_levels, normalise, seed_beads)
 from tapjump.tracking.height import fit_height, stack_heights
 from tapjump.tracking.refine import effective_sigmas, model_image
+from tapjump.tracking.geometry import Container, Geometry
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -46,26 +47,25 @@ def test_seeds_and_heights_on_a_model_stack():
     rng = np.random.default_rng(3)
     c = _lattice(rng)
     shape = (62, 200, 210)
-    P = model_image(shape, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF)
+    P = model_image(shape, c, np.full(len(c), R), Geometry(VOX, psf_sigma_um=PSF))
     img = 100 + 200 * (1 - P) * np.exp(-np.arange(shape[0])[:, None, None] * VOX[0] / 8000)  # attenuation
     lv = fluid_levels(img)
     f = normalise(img, lv)
     assert abs(float(np.median(f[P < 1e-3])) - 1) < 0.05 and abs(float(np.median(f[P > 1 - 1e-3]))) < 0.02
-    seeds, peak = seed_beads(f, voxel_um=VOX, origin_um=(0, 0, 0), radius_um=R)
+    seeds, peak = seed_beads(f, Geometry(VOX, (0, 0, 0), R))
     assert len(seeds) == len(c)
     from scipy.spatial import cKDTree
 
     d, _ = cKDTree(c).query(seeds)
     assert d.max() < 30.0  # a voxel or so
     sxy, sz = effective_sigmas(PSF, VOX)
-    cen, rad, used = stack_heights(f, seeds, R, voxel_um=VOX, origin_um=(0, 0, 0), sigma_z_um=sz, pad_um=3 * sxy)
+    cen, rad, used = stack_heights(f, seeds, Geometry(VOX, (0, 0, 0), R), sigma_z_um=sz, pad_um=3 * sxy)
     d2, idx = cKDTree(c).query(cen)
     assert np.all(used >= 2)
     assert np.abs(cen[:, 0] - c[idx, 0]).max() < 15.0   # height from r(z): better than a slice (24 um)
     assert np.abs(rad - R).max() < 15.0
     # stage 2 on every 2nd row and column (what stride 2 uses) starts the refinement as well
-    cen2, rad2, used2 = stack_heights(f, seeds, R, voxel_um=VOX, origin_um=(0, 0, 0), sigma_z_um=sz, pad_um=3 * sxy,
-                                      step=2)
+    cen2, rad2, used2 = stack_heights(f, seeds, Geometry(VOX, (0, 0, 0), R), sigma_z_um=sz, pad_um=3 * sxy, step=2)
     assert np.abs(cen2[:, 0] - c[idx, 0]).max() < 15.0 and np.abs(rad2 - R).max() < 15.0
     assert np.abs(cen2[:, 1:] - cen[:, 1:]).max() < 12.0
 
@@ -104,20 +104,20 @@ def test_container_wall_is_found_and_absent_wall_skipped():
     inside = (yy - 700.0) ** 2 + (xx - 760.0) ** 2 < 650.0**2
     rng = np.random.default_rng(0)
     img = np.where(inside, 300.0, 100.0)[None].repeat(shape[0], 0) + rng.normal(0, 5, shape)
-    cont = find_container(img, voxel_um=VOX, origin_um=(0, 0, 0))
+    cont = find_container(img, Geometry(VOX, (0, 0, 0)))
     assert cont is not None
     assert cont.axis_yx_um == pytest.approx((700.0, 760.0), abs=6.0)
     assert cont.diameter_um == pytest.approx(1300.0, abs=12.0)
     mask = cont.inside(shape[1:], (0, 0), (12.0, 12.0))
     assert (mask == inside).mean() > 0.99
-    assert find_container(300.0 + rng.normal(0, 5, shape), voxel_um=VOX, origin_um=(0, 0, 0)) is None
+    assert find_container(300.0 + rng.normal(0, 5, shape), Geometry(VOX, (0, 0, 0))) is None
 
 
 def test_floor_is_found_below_the_fluid():
     norm = np.ones((20, 30, 30), np.float32)
     norm[:5] = 0.02  # glass below the fluid
-    assert find_floor(norm, voxel_um=VOX, origin_um=(100.0, 0, 0)) == pytest.approx(100 + 24 * 4.5)
-    assert find_floor(np.ones((5, 4, 4)), voxel_um=VOX, origin_um=(0, 0, 0)) is None
+    assert find_floor(norm, None, Geometry(VOX, (100.0, 0, 0))) == pytest.approx(100 + 24 * 4.5)
+    assert find_floor(np.ones((5, 4, 4)), None, Geometry(VOX, (0, 0, 0))) is None
     assert isinstance(Container((0, 0), 10).to_dict(), dict)
 
 
@@ -137,7 +137,7 @@ def test_container_wall_is_located_to_a_micrometre_in_a_rendered_noisy_stack(pre
     img = render_image(c, np.full(len(c), 300.0), params, win)
     vox = tuple(params.voxel_um)
     origin = tuple(0.5 * v for v in vox)   # Window from 0: voxel centres half a voxel in
-    cont = find_container(img, voxel_um=vox, origin_um=origin)
+    cont = find_container(img, Geometry(vox, origin))
     assert cont is not None
     assert cont.diameter_um == pytest.approx(2400.0, abs=1.5)
     assert np.hypot(cont.axis_yx_um[0] - 1300.0, cont.axis_yx_um[1] - 1250.0) < 1.5
@@ -171,11 +171,11 @@ def test_tap_blocks_equal_the_separate_passes():
     vox, R = (24.0, 12.0, 12.0), 300.0
     inside = np.ones(img.shape[1:], bool)
     inside[:, :9] = False
-    lv, coarse, means = tap_blocks(img, radius_um=R, voxel_um=vox, inside=inside)
+    lv, coarse, means = tap_blocks(img, Geometry(vox, (0.0, 0.0, 0.0), R), inside=inside)
     want = fluid_levels(img, inside=inside, block=level_block(R, vox))
     np.testing.assert_allclose(lv.dark, want.dark, rtol=1e-9)
     np.testing.assert_allclose(lv.fluid, want.fluid, rtol=1e-9)
     np.testing.assert_allclose(coarse, block_normalised(img, lv, bin_factors(R, vox)), atol=2e-6)
-    kw = dict(voxel_um=vox, origin_um=(0.0, 0.0, 0.0), noise=(4.0, 1.0), factors=(2, 4, 4))
-    g = fit_grid(img, slice_means=means, **kw)
-    np.testing.assert_allclose(g.image, fit_grid(img, **kw).image, rtol=1e-6)
+    kw = dict(noise=(4.0, 1.0), factors=(2, 4, 4))
+    g = fit_grid(img, Geometry(vox), slice_means=means, **kw)
+    np.testing.assert_allclose(g.image, fit_grid(img, Geometry(vox), **kw).image, rtol=1e-6)

@@ -10,10 +10,11 @@ import pandas as pd
 
 from tapjump.tracking.link import link_taps, register_shift, stitch_jumps
 from tapjump.tracking.refine import model_image
+from tapjump.tracking.geometry import Geometry
 
 
 def _beads(shape, vox, centres):
-    return 1.0 - model_image(shape, centres, np.full(len(centres), 300.0), voxel_um=vox, psf_sigma_um=(24.0, 12.0))
+    return 1.0 - model_image(shape, centres, np.full(len(centres), 300.0), Geometry(vox, psf_sigma_um=(24.0, 12.0)))
 
 
 @pytest.mark.parametrize("shift_um", [(0.0, 0.0, 0.0), (12.0, -30.5, 7.3), (-40.0, 55.0, -18.0)])

@@ -8,6 +8,7 @@ import pytest
 from tapjump.tracking.config import TrackConfig
 from tapjump.tracking.locate import BEAD_COLUMNS, locate_stack
 from tapjump.tracking.refine import model_image
+from tapjump.tracking.geometry import Geometry
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -29,14 +30,14 @@ def _image(centres, radii=None, seed=0, speck=None):
     c, r = np.asarray(centres, float), radii
     if speck is not None:
         c, r = np.vstack([c, speck[0]]), np.r_[r, speck[1]]
-    f = np.clip(1 - model_image(SHAPE, c, r, voxel_um=VOX, psf_sigma_um=PSF), 0, 1)
+    f = np.clip(1 - model_image(SHAPE, c, r, Geometry(VOX, psf_sigma_um=PSF)), 0, 1)
     img = 100.0 + 200.0 * f
     img += np.random.default_rng(seed + 100).normal(0, 1, img.shape) * np.sqrt(16 + 400 * f)
     return img.astype(np.float32)
 
 
 def _locate(img, **kw):
-    return locate_stack(img, voxel_um=VOX, origin_um=(0.0, 0.0, 0.0), radius_um=R, config=kw.pop("config", CFG), **kw)
+    return locate_stack(img, Geometry(VOX, (0.0, 0.0, 0.0), R), config=kw.pop('config', CFG), **kw)
 
 
 def _match(found, truth):

@@ -11,6 +11,7 @@ import tapjump.acquisition as aq
 from tapjump.errors import ParameterError
 from tapjump.tracking import TrackConfig, rerun_jumps, track
 from tapjump.tracking.refine import model_image
+from tapjump.tracking.geometry import Geometry
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -37,7 +38,7 @@ def _write(tmp_path, traj, noise=True, seed=0):
 
     def images():
         for c in traj:
-            f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF), 0, 1)
+            f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), Geometry(VOX, psf_sigma_um=PSF)), 0, 1)
             img = 100.0 + 200.0 * f
             if noise:
                 img = img + rng.normal(0, 1, img.shape) * np.sqrt(16 + 400 * f)
@@ -165,11 +166,10 @@ def test_estimate_psf_recovers_the_widths_of_a_model_stack(psf):
 
     rng = np.random.default_rng(3)
     c = _scene()[0]
-    f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=psf), 0, 1)
+    f = np.clip(1 - model_image(SHAPE, c, np.full(len(c), R), Geometry(VOX, psf_sigma_um=psf)), 0, 1)
     img = 100.0 + 200.0 * f + rng.normal(0, 1, SHAPE) * np.sqrt(16 + 400 * f)
     start = c + rng.normal(0, 5.0, c.shape)
-    sz, sxy = estimate_psf(img, start, np.full(len(c), R + 4.0), voxel_um=VOX, origin_um=(0.0, 0.0, 0.0),
-                           noise=(16.0, 2.0))
+    sz, sxy = estimate_psf(img, start, np.full(len(c), R + 4.0), Geometry(VOX, (0.0, 0.0, 0.0)), noise=(16.0, 2.0))
     assert sz == pytest.approx(psf[0], rel=0.04) and sxy == pytest.approx(psf[1], rel=0.04)
 
 

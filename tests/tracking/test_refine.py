@@ -7,6 +7,7 @@ import pytest
 
 from tapjump.tracking._kernels import ball_profile
 from tapjump.tracking.refine import model_image, refine_stack
+from tapjump.tracking.geometry import Container, Geometry
 
 VOX = (24.0, 12.0, 12.0)
 PSF = (24.0, 12.0)
@@ -21,7 +22,7 @@ def _cluster(rng, jitter=3.0):
 
 
 def _image(c, radii, shape, origin, a=100.0, b=200.0, noise=0.0, rng=None):
-    P = model_image(shape, c, radii, voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF)
+    P = model_image(shape, c, radii, Geometry(VOX, origin, psf_sigma_um=PSF))
     f = np.clip(1 - P, 0, 1)
     img = a + b * f
     if noise:
@@ -54,7 +55,7 @@ def test_noiseless_model_image_is_recovered_exactly():
     shape, origin = (70, 130, 170), (0.0, 0.0, 0.0)
     img = _image(c, radii, shape, origin)
     seed = c + rng.normal(0, 20, c.shape)
-    res = refine_stack(img, seed, np.full(5, 290.0), voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_sweeps=4)
+    res = refine_stack(img, seed, np.full(5, 290.0), Geometry(VOX, origin, psf_sigma_um=PSF), n_sweeps=4)
     np.testing.assert_allclose(res.centres, c, atol=2e-3)  # micrometres
     np.testing.assert_allclose(res.radii, radii, atol=2e-3)
     np.testing.assert_allclose(res.levels[:, 0], 100.0, atol=1e-3)
@@ -70,8 +71,9 @@ def test_noisy_fits_are_unbiased_and_their_sigmas_calibrated():
     errs, sigs = [], []
     for _ in range(6):
         img = _image(c, radii, shape, origin, noise=400.0, rng=rng)
-        res = refine_stack(img, c + rng.normal(0, 10, c.shape), np.full(5, 295.0), voxel_um=VOX, origin_um=origin,
-                           psf_sigma_um=PSF, n_sweeps=3)
+        res = refine_stack(img, c + rng.normal(0, 10, c.shape), np.full(5, 295.0),
+                           Geometry(VOX, origin, psf_sigma_um=PSF),
+                           n_sweeps=3)
         errs.append(res.centres - c)
         sigs.append(res.sigma[:, :3])
     z = np.concatenate(errs) / np.concatenate(sigs)
@@ -86,12 +88,13 @@ def test_beads_touching_the_container_wall_are_not_pulled_by_it():
     shape, origin = (40, 110, 110), (0.0, 0.0, 0.0)
     wall = ((660.0, 2100.0), 3000.0)        # axis to the right: the wall crosses the field at x = 600 um
     c = np.array([[480.0, 660.0, 905.0]])   # inside, its surface 5 um from the wall
-    P = model_image(shape, c, [R], voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, wall=wall)
+    P = model_image(shape, c, [R], Geometry(VOX, origin, psf_sigma_um=PSF, container=Container(*wall)))
     assert P[:, 55, 0].min() > 0.99         # beyond the wall: glass, dark
     img = 100 + 200 * np.clip(1 - P, 0, 1)
-    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_sweeps=2, noise=(4.0, 2.0))
-    good = refine_stack(img, c + 5, [295.0], wall=wall, **kw)
-    bad = refine_stack(img, c + 5, [295.0], **kw)
+    kw = dict(n_sweeps=2, noise=(4.0, 2.0))
+    geo = Geometry(VOX, origin, psf_sigma_um=PSF)
+    good = refine_stack(img, c + 5, [295.0], geo.replace(container=Container(*wall)), **kw)
+    bad = refine_stack(img, c + 5, [295.0], geo, **kw)
     assert np.abs(good.centres - c).max() < 0.01
     assert np.abs(bad.centres - c).max() > 0.5   # the unmodelled glass biases the centre
     assert wall_darkness((3, 3), (0, 0), (1, 1), ((0.0, 0.0), 100.0), 1.0).max() < 1e-6
@@ -104,7 +107,7 @@ def test_image_noise_recovers_a_known_signal_dependent_noise(nz):
     rng = np.random.default_rng(5)
     c = _cluster(rng)
     c[:, 0] = np.clip(c[:, 0], 300, nz * VOX[0] - 300)
-    P = model_image((nz, 130, 170), c, np.full(len(c), R), voxel_um=VOX, psf_sigma_um=PSF)
+    P = model_image((nz, 130, 170), c, np.full(len(c), R), Geometry(VOX, psf_sigma_um=PSF))
     f = np.clip(1 - P, 0, 1)
     v0, v1 = 9.0, 2.0
     img = 100.0 + 400.0 * f
@@ -120,9 +123,10 @@ def test_adaptive_sweeps_continue_until_the_beads_settle():
     c = np.array([[500.0, 650.0, 800.0]])
     shape, origin = (44, 110, 140), (0.0, 0.0, 0.0)
     img = _image(c, [R], shape, origin)
-    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, n_iter=1, noise=(4.0, 2.0), tol=0.0)
-    short = refine_stack(img, c + 15.0, [R], n_sweeps=1, **kw)
-    res = refine_stack(img, c + 15.0, [R], n_sweeps=1, max_sweeps=8, settle_sigma=0.2, **kw)
+    geo = Geometry(VOX, origin, psf_sigma_um=PSF)
+    kw = dict(n_iter=1, noise=(4.0, 2.0), tol=0.0)
+    short = refine_stack(img, c + 15.0, [R], geo, n_sweeps=1, **kw)
+    res = refine_stack(img, c + 15.0, [R], geo, n_sweeps=1, max_sweeps=8, settle_sigma=0.2, **kw)
     assert np.abs(short.centres - c).max() > 0.05          # one step is not enough from 15 um off
     assert res.sweeps > 2 and np.abs(res.centres - c).max() < 0.01
 
@@ -175,9 +179,10 @@ def test_colour_and_jacobi_sweeps_reach_the_same_centres():
     shape, origin = (70, 130, 170), (-200.0, 0.0, 0.0)
     img = _image(c, np.full(len(c), R), shape, origin)
     start = c + rng.normal(0, 6.0, c.shape)
-    kw = dict(voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF, noise=(4.0, 2.0), n_sweeps=16)
-    gs = refine_stack(img, start, np.full(len(c), R), **kw)
-    jac = refine_stack(img, start, np.full(len(c), R), gauss_seidel=False, **kw)
+    geo = Geometry(VOX, origin, psf_sigma_um=PSF)
+    kw = dict(noise=(4.0, 2.0), n_sweeps=16)
+    gs = refine_stack(img, start, np.full(len(c), R), geo, **kw)
+    jac = refine_stack(img, start, np.full(len(c), R), geo, gauss_seidel=False, **kw)
     assert np.abs(gs.centres - c).max() < 0.3 and np.abs(start - c).max() > 6.0
     np.testing.assert_allclose(gs.centres, jac.centres, atol=2e-3)
     np.testing.assert_allclose(gs.radii, jac.radii, atol=2e-3)
@@ -187,15 +192,15 @@ def test_fit_grid_is_block_means_with_their_grid_and_noise():
     from tapjump.tracking.refine import fit_grid
 
     img = np.arange(5 * 9 * 8, dtype=np.float64).reshape(5, 9, 8)
-    g = fit_grid(img, voxel_um=VOX, origin_um=(10.0, 20.0, 30.0), noise=(8.0, 4.0), factors=(2, 4, 4))
+    g = fit_grid(img, Geometry(VOX, (10.0, 20.0, 30.0)), noise=(8.0, 4.0), factors=(2, 4, 4))
     # whole blocks only: 4 of 5 slices, 8 of 9 rows, 8 columns
     want = img[:4, :8, :8].reshape(2, 2, 2, 4, 2, 4).mean(axis=(1, 3, 5))
     np.testing.assert_allclose(g.image, want, rtol=1e-6)
-    assert g.voxel_um == (48.0, 48.0, 48.0)
     # element (0, 0, 0) is centred between voxels 0 and 1 (z) and 1 and 2 (y, x)
-    assert g.origin_um == (10.0 + 12.0, 20.0 + 18.0, 30.0 + 18.0)
+    assert g.geometry.origin_um == (10.0 + 12.0, 20.0 + 18.0, 30.0 + 18.0)
+    assert g.geometry.voxel_um == (48.0, 48.0, 48.0)
     assert g.noise == (0.25, 0.125)          # the variance of a mean of 32 voxels
-    same = fit_grid(img, voxel_um=VOX, origin_um=(0, 0, 0), noise=(8.0, 4.0))
+    same = fit_grid(img, Geometry(VOX, (0, 0, 0)), noise=(8.0, 4.0))
     assert same.image is img and same.noise == (8.0, 4.0)
 
 
@@ -219,11 +224,11 @@ def test_fits_on_block_means_beat_striding_and_stay_calibrated():
     for _ in range(4):
         img = _image(c, radii, shape, origin, noise=400.0, rng=rng)
         start = c + rng.normal(0, 5, c.shape)
-        g = fit_grid(img, voxel_um=VOX, origin_um=origin, noise=(4.0, 2.0), factors=(2, 4, 4))
-        rb = refine_stack(g.image, start, np.full(5, 295.0), voxel_um=g.voxel_um, origin_um=g.origin_um,
-                          psf_sigma_um=PSF, noise=g.noise, n_sweeps=3)
-        rs = refine_stack(img, start, np.full(5, 295.0), voxel_um=VOX, origin_um=origin, psf_sigma_um=PSF,
-                          noise=(4.0, 2.0), n_sweeps=3, stride=4)
+        g = fit_grid(img, Geometry(VOX, origin), noise=(4.0, 2.0), factors=(2, 4, 4))
+        rb = refine_stack(g.image, start, np.full(5, 295.0), g.geometry.replace(psf_sigma_um=PSF), noise=g.noise,
+                          n_sweeps=3)
+        rs = refine_stack(img, start, np.full(5, 295.0), Geometry(VOX, origin, psf_sigma_um=PSF), noise=(4.0, 2.0),
+                          n_sweeps=3, stride=4)
         eb.append(rb.centres - c)
         sb.append(rb.sigma[:, :3])
         es.append(rs.centres - c)
@@ -235,9 +240,9 @@ def test_fits_on_block_means_beat_striding_and_stay_calibrated():
     z = eb / sb
     assert 0.7 < z.std() < 1.8
     clean = _image(c, radii, shape, origin)
-    g = fit_grid(clean, voxel_um=VOX, origin_um=origin, noise=(4.0, 2.0), factors=(2, 4, 4))
-    rc = refine_stack(g.image, c + 3.0, np.full(5, 295.0), voxel_um=g.voxel_um, origin_um=g.origin_um,
-                      psf_sigma_um=PSF, noise=g.noise, n_sweeps=4)
+    g = fit_grid(clean, Geometry(VOX, origin), noise=(4.0, 2.0), factors=(2, 4, 4))
+    rc = refine_stack(g.image, c + 3.0, np.full(5, 295.0), g.geometry.replace(psf_sigma_um=PSF), noise=g.noise,
+                      n_sweeps=4)
     assert np.abs(rc.centres - c).max() < 0.3
 
 
@@ -250,12 +255,12 @@ def test_unexplained_mask_equals_thresholding_the_rendered_model():
     c = rng.uniform([0, 0, 0], [1440, 2880, 2880], (60, 3))
     r = rng.uniform(280, 320, 60)
     wall = ((1400.0, 1500.0), 2600.0)
-    P = model_image(shape, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall)
+    P = model_image(shape, c, r, Geometry(vox, org, psf_sigma_um=PSF, container=Container(*wall)))
     # the image: the model with noise and unexplained dark specks
     norm = np.clip(1 - P + rng.normal(0, 0.3, shape) - 0.3 * (rng.random(shape) < 0.2), -1, 2).astype(np.float32)
     want = (norm < 0.5) & (P < 0.1)
-    got = _unexplained_mask(norm, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall)
+    geo = Geometry(vox, org, psf_sigma_um=PSF, container=Container(*wall))
+    got = _unexplained_mask(norm, c, r, geo)
     assert want.sum() > 1000
     np.testing.assert_array_equal(got, want)
-    assert not _unexplained_mask(norm, c, r, voxel_um=vox, origin_um=org, psf_sigma_um=PSF, wall=wall,
-                                 dark_max=-2.0).any()
+    assert not _unexplained_mask(norm, c, r, geo, dark_max=-2.0).any()

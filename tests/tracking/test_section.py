@@ -10,6 +10,7 @@ import tapjump.acquisition as aq
 from tapjump.simulation.render import RenderParams, Window, render_image
 from tapjump.tracking import TrackConfig, track
 from tapjump.tracking.section import resolve_signs
+from tapjump.tracking.geometry import Geometry
 
 R = 300.0
 
@@ -253,8 +254,8 @@ def _locate(centres, cue_level, seed=0, size=1800.0):
     win = Window(x_um=(0, size), y_um=(0, size), z_um=(0, 1200))
     _, origin = win.grid(P.voxel_um)
     img = np.asarray(render_image(c, np.full(len(c), R), P, win, tap=0, check=False), float).reshape(-1, int(round(size / 6)))
-    res = locate_section(img, voxel_um=(np.nan, *P.voxel_um[1:]), origin_um=(plane, origin[1], origin[2]), radius_um=R,
-                         config=TrackConfig(psf_sigma_um=(P.psf_sigma_z_um, P.psf_sigma_xy_um)))
+    geometry = Geometry((np.nan, *P.voxel_um[1:]), (plane, origin[1], origin[2]), R)
+    res = locate_section(img, geometry, config=TrackConfig(psf_sigma_um=(P.psf_sigma_z_um, P.psf_sigma_xy_um)))
     return res.beads, c, plane
 
 

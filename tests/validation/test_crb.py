@@ -8,6 +8,7 @@ import pytest
 from tapjump.errors import ParameterError
 from tapjump.simulation.render import RenderParams, render_image
 from tapjump.validation.crb import _scene, crb_centre, fisher_information
+from tapjump.tracking.geometry import Geometry
 
 #: A small bead (20 px across) under the realistic preset's detector: fast to render and to fit.
 SMALL = RenderParams.preset("realistic", diameter_um=240.0, attenuation_length_um=None, lateral_amplitude=0.0,
@@ -71,9 +72,9 @@ def test_the_tracker_fit_does_not_beat_the_bound():
     errs = np.empty((n, 3))
     for s in range(n):
         img = render_image(c[None], np.array([R]), p.replace(seed=s), win)
-        res = refine_stack(img, (c + rng.normal(0, 3, 3))[None], np.array([0.98 * R]), voxel_um=SMALL.voxel_um,
-                           origin_um=tuple(origin), psf_sigma_um=(SMALL.psf_sigma_z_um, SMALL.psf_sigma_xy_um),
-                           n_sweeps=1, n_iter=10, noise=noise)
+        geometry = Geometry(SMALL.voxel_um, tuple(origin), psf_sigma_um=(SMALL.psf_sigma_z_um, SMALL.psf_sigma_xy_um))
+        res = refine_stack(img, (c + rng.normal(0, 3, 3))[None], np.array([0.98 * R]), geometry, n_sweeps=1, n_iter=10,
+                           noise=noise)
         errs[s] = res.centres[0] - c
     ratio = errs.var(axis=0, ddof=1) / crb ** 2
     tol = 3 * np.sqrt(2 / (n - 1))                        # 3 sd of a sample variance ratio

@@ -183,11 +183,12 @@ def _render(c, radii, params, size_zyx, tap=0):
 def _locate(img, vox, origin, params, radius_um=R_UM, psf=None):
     """Cold locate of one stack with the PSF given (sigma_z, sigma_xy); returns the bead table."""
     from tapjump.tracking import TrackConfig
+    from tapjump.tracking.geometry import Geometry
     from tapjump.tracking.locate import locate_stack
 
     sxy, sz = params.psf_sigmas_um
     cfg = TrackConfig(diameter_um=2 * radius_um, psf_sigma_um=psf if psf is not None else (sz, sxy))
-    return locate_stack(img, voxel_um=vox, origin_um=origin, radius_um=radius_um, config=cfg).beads
+    return locate_stack(img, Geometry(vox, origin, radius_um), config=cfg).beads
 
 
 def _measure(beads, truth, vox, origin, params, config, diameter_um=D_UM):
@@ -291,9 +292,10 @@ def _case_psf_estimated(config):
     c, size = _cluster(config.seed)
     img, vox, origin, truth = _render(c, np.full(len(c), R_UM), p, size)
     from tapjump.tracking import TrackConfig
+    from tapjump.tracking.geometry import Geometry
     from tapjump.tracking.locate import locate_stack
 
-    res = locate_stack(img, voxel_um=vox, origin_um=origin, radius_um=R_UM, config=TrackConfig())
+    res = locate_stack(img, Geometry(vox, origin, R_UM), config=TrackConfig())
     out = _measure(res.beads, truth, vox, origin, p, config)
     sz, sxy = res.scene.psf_sigma_um
     out["detail"] = {"psf_found_um": f"{sz:.2f},{sxy:.2f}", "psf_true_um": f"{p.psf_sigma_z_um:.2f},"

@@ -78,7 +78,7 @@ SETTINGS = {
 }
 
 #: trackpy variants: the plain recipe and the tuned one (see :func:`trackpy_baseline`)
-TRACKPY_VARIANTS = ("issue", "tuned")
+TRACKPY_VARIANTS = ("plain", "tuned")
 
 
 @dataclass
@@ -268,7 +268,7 @@ def trackpy_baseline(seq, *, diameter_um: float, variant: str = "tuned", mass_pe
     first tap's feature masses, and ``link`` with search range
     ``search_range_D`` D in micrometres (memory 3).
 
-    ``"issue"``
+    ``"plain"``
         The plain recipe: the stack inverted as ``max - image``, trackpy's own band-pass
         preprocessing (noise size 1, smoothing size = diameter).
     ``"tuned"``
@@ -285,7 +285,7 @@ def trackpy_baseline(seq, *, diameter_um: float, variant: str = "tuned", mass_pe
     seq : TapSequence
     diameter_um : float
         Bead diameter D.
-    variant : {"issue", "tuned"}
+    variant : {"plain", "tuned"}
     mass_percentile : float
     search_range_D : float
 
@@ -318,7 +318,7 @@ def trackpy_baseline(seq, *, diameter_um: float, variant: str = "tuned", mass_pe
 
     def invert(img):
         img = np.asarray(img, np.float32)
-        if variant == "issue":
+        if variant == "plain":
             return img.max() - img
         inv = np.clip(np.float32(np.percentile(img[::2, ::4, ::4], 90)) - img, 0, None)
         return np.pad(inv, [(p, p) for p in pad])
@@ -693,7 +693,7 @@ def plot_pareto(table, path) -> Path:
 
     markers = {"tapjump default": "o", "tapjump psf given": "s", "tapjump cold": "v", "tapjump fast": "^",
                "tapjump one warm sweep": "<", "tapjump stride 2": ">",
-               "tapjump fast, psf given": "D", "tapjump accurate": "P", "trackpy issue": "x", "trackpy tuned": "X"}
+               "tapjump fast, psf given": "D", "tapjump accurate": "P", "trackpy plain": "x", "trackpy tuned": "X"}
     fig, ax = plt.subplots(figsize=(7.5, 5.5))
     for k, (scene, g) in enumerate(table.groupby("scene", sort=False)):
         colour = f"C{k}"
@@ -740,7 +740,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                       "(separate with ';' when a name holds a comma; default: per scene)")
     p.add_argument("--repeats", type=int, default=1, help="timed runs per row, median reported (default 1)")
     p.add_argument("--no-trackpy", action="store_true", help="skip the trackpy baseline")
-    p.add_argument("--trackpy", default="issue,tuned", help="trackpy variants (default issue,tuned)")
+    p.add_argument("--trackpy", default="plain,tuned", help="trackpy variants (default plain,tuned)")
     p.add_argument("--quick", action="store_true", help="CI-sized: the small `quick` scene, 2 taps, 2 settings")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 

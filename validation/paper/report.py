@@ -426,7 +426,7 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
                      f"by tap {T // 10} (T/10): {_ms(rf, 2)}",
                      "agrees" if math.isfinite(rf[0]) and rf[0] > 0.5 and J["phi_rise"][0] > 0 else
                      "disagrees (rise not front-loaded)" if math.isfinite(rf[0]) else "cannot tell"))
-        rows.append(("Bulk Phi stays below random close packing (issue 3: never above 0.645)", "-",
+        rows.append(("Bulk Phi stays below random close packing (never above 0.645)", "-",
                      f"largest bulk Phi in any run and tap: {_f(max(J['phi_max'], I.get('phi_max', 0)))}",
                      "agrees" if max(J["phi_max"], I.get("phi_max", 0)) <= 0.645 else "disagrees"))
         d1 = J["disp_first100"]

@@ -64,8 +64,9 @@ def _simulate_task(cfg_dict: dict, path: str) -> dict:
                      taps=cfg.taps if saved_taps != cfg.taps else None)
     except Exception as exc:  # reported, the other runs go on
         return {"run": p.name, "before": status, "after": run_status(p, cfg)[0], "seconds": time.perf_counter() - t0,
-                "error": f"{exc.__class__.__name__}: {exc}"}
-    return {"run": p.name, "before": status, "after": "done", "seconds": time.perf_counter() - t0, "error": ""}
+                "error": f"{exc.__class__.__name__}: {exc}", "pid": os.getpid()}
+    return {"run": p.name, "before": status, "after": "done", "seconds": time.perf_counter() - t0, "error": "",
+            "pid": os.getpid()}
 
 
 class _TapWatcher(threading.Thread):
@@ -117,8 +118,9 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
     Returns
     -------
     DataFrame
-        One row per run: ``run, mode, seed, before, after, seconds, error``
-        (``before``: missing / partial / done; a done run is not touched).
+        One row per run: ``run, mode, seed, before, after, seconds, error, pid``
+        (``before``: missing / partial / done; a done run is not touched; ``pid``:
+        the worker process that ran it, 0 for a run not touched).
     """
     import dask
 
@@ -132,7 +134,7 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
             p = run_dir(out, mode, seed)
             status, tap = run_status(p, sc)  # fails early on a mismatched run
             row = {"run": p.name, "mode": mode, "seed": seed, "before": status, "after": status,
-                   "seconds": 0.0, "error": ""}
+                   "seconds": 0.0, "error": "", "pid": 0}
             rows.append(row)
             if status != "done":
                 todo.append((row, sc, p))
@@ -153,7 +155,7 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
         finally:
             watcher.close()
         for (row, _, _), res in zip(todo, results):
-            row.update({k: res[k] for k in ("before", "after", "seconds", "error")})
+            row.update({k: res[k] for k in ("before", "after", "seconds", "error", "pid")})
     return pd.DataFrame(rows)
 
 

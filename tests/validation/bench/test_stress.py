@@ -32,7 +32,7 @@ def _row(name: str) -> dict:
     return run_case(QUICK[name], CFG)
 
 
-def test_the_quick_sweep_covers_every_axis_of_the_issue():
+def test_the_quick_sweep_covers_every_stress_axis():
     groups = {c.group for c in QUICK.values()}
     assert groups >= {"photons", "psf", "anisotropy", "bead size", "dtype", "saturation", "geometry", "empty",
                       "sim eps", "sim N", "sim long"}

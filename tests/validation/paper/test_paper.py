@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import time
 
@@ -115,12 +116,12 @@ def test_quick_writes_every_output(quick):
 
 
 def test_runs_ran_in_parallel(quick):
-    """Two workers: the first two runs overlap in time (dask's default batching would run them one by one)."""
+    """Two workers share the four runs (dask's default batching would hand them all to one worker)."""
     out, _ = quick
-    # run.json is written once the initial packing is settled, the checkpoint last (ns file times)
-    spans = sorted(((p / "run.json").stat().st_mtime_ns, (p / "checkpoint.npz").stat().st_mtime_ns)
-                   for p in (out / "runs").iterdir())
-    assert spans[1][0] < spans[0][1]  # the second started before the first ended
+    ran = json.loads((out / "results.json").read_text())["simulated_this_call"]
+    assert len(ran) == 4 and all(r["after"] == "done" for r in ran)
+    pids = {r["pid"] for r in ran}
+    assert len(pids) == 2 and os.getpid() not in pids      # two worker processes, neither this one
 
 
 def test_phi_table_equals_phi_csv(quick):
