@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -24,3 +27,19 @@ def peri_stack() -> Path:
     if not PERI_STACK.is_file():
         pytest.skip(f"the real confocal stack is not at {PERI_STACK} (../shared/ absent in this checkout)")
     return PERI_STACK
+
+
+@pytest.fixture
+def with_two_threads():
+    """Run Python code in a fresh process whose numba has two threads, even on a one-core runner.
+
+    ``NUMBA_NUM_THREADS`` is read when numba starts, so a thread-count comparison inside this process
+    would compare one thread with itself where the machine has one core.  Returns the code's stdout.
+    """
+    def run(code: str) -> str:
+        env = dict(os.environ, NUMBA_NUM_THREADS="2")
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert res.returncode == 0, res.stderr
+        return res.stdout
+
+    return run

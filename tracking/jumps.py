@@ -42,7 +42,8 @@ def delaunay_neighbours(points: np.ndarray, ids: np.ndarray) -> dict[int, set[in
 
 
 def catalogue_jumps(traj: pd.DataFrame, *, diameter_um: float, jump_ratio: float = 10.0,
-                    jump_min_D: float = AMBIGUOUS_D, layer_D: float = LAYER_D, cage_min_change: int = 2, trim: float = 5.0) -> tuple[pd.DataFrame, str]:
+                    jump_min_D: float = AMBIGUOUS_D, layer_D: float = LAYER_D, cage_min_change: int = 2,
+                    trim: float = 5.0) -> tuple[pd.DataFrame, str]:
     """Jump catalogue of a linked positions table.
 
     Parameters

@@ -43,9 +43,13 @@ def test_msd_over_all_origins_equals_trackpy_emsd():
     vh = tp.vanhove(wide, lagtime=1, bins=15)           # (ensemble=True warns under pandas 3: trackpy's own call)
     assert vh.shape == (15, 60) and np.isfinite(vh.to_numpy()).all()
     disp = vanhove.displacements(pos, diameter_um=D)
-    edges = np.append(vh.index.to_numpy(), np.inf)
-    ours = np.histogram(disp["dx_um"], bins=np.histogram_bin_edges(disp["dx_um"], bins=15))[0]
-    assert ours.sum() == len(disp) == 60 * 11 and len(edges) == 16
+    assert len(disp) == 60 * 11
+    # our per-tap x displacements give trackpy's van Hove: its bins, and each bead's density in them
+    edges = np.histogram_bin_edges(disp["dx_um"], bins=15)
+    np.testing.assert_allclose(vh.index.to_numpy(), edges[:-1], rtol=1e-12)
+    for pid, g in disp.groupby("particle"):
+        ours = np.histogram(g["dx_um"], bins=edges, density=True)[0]
+        np.testing.assert_allclose(vh[pid].to_numpy(), ours, rtol=1e-9, atol=1e-12)
 
 
 def test_layer_drift_is_recovered_and_removed():

@@ -62,8 +62,10 @@ def test_seeds_and_heights_on_a_model_stack():
     cen, rad, used = stack_heights(f, seeds, Geometry(VOX, (0, 0, 0), R), sigma_z_um=sz, pad_um=3 * sxy)
     d2, idx = cKDTree(c).query(cen)
     assert np.all(used >= 2)
-    assert np.abs(cen[:, 0] - c[idx, 0]).max() < 15.0   # height from r(z): better than a slice (24 um)
-    assert np.abs(rad - R).max() < 15.0
+    # height from r(z) on a noiseless model stack: to a fiftieth of a slice (24 um), 0.52 um at worst here
+    assert np.abs(cen[:, 0] - c[idx, 0]).max() < 2.0
+    # the radius with the axial blur added back: unbiased to 0.4 um (without it the radii come out 1 um small)
+    assert np.abs(rad - R).max() < 1.0 and abs(float(np.mean(rad - R))) < 0.4
     # stage 2 on every 2nd row and column (what stride 2 uses) starts the refinement as well
     cen2, rad2, used2 = stack_heights(f, seeds, Geometry(VOX, (0, 0, 0), R), sigma_z_um=sz, pad_um=3 * sxy, step=2)
     assert np.abs(cen2[:, 0] - c[idx, 0]).max() < 15.0 and np.abs(rad2 - R).max() < 15.0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from tapjump.tracking.jumps import catalogue_jumps
 
@@ -51,3 +52,47 @@ def test_a_small_jump_in_a_quiet_layer_is_caught_by_the_relative_criterion():
     cat, _ = catalogue_jumps(_table(before, after), diameter_um=D, cage_min_change=0)
     assert quiet in set(cat.particle)
     assert set(cat.particle) <= {quiet}  # the flowing layer's 0.08-0.16 D moves are not jumps
+
+
+def test_the_absolute_threshold_sits_at_a_quarter_diameter():
+    """In a flowing layer (the relative test cannot fire) 0.27 D is a jump and 0.22 D is not."""
+    rng = np.random.default_rng(5)
+    before, after, top = _two_layers(rng)
+    above, below = top[3], top[17]
+    after[above] = before[above] + np.array([0.0, 0.0, -0.27]) * D
+    after[below] = before[below] + np.array([0.0, 0.0, -0.22]) * D
+    for cage in (2, 100):     # 100: no cage can break, 0.25 D alone makes the jump
+        cat, reason = catalogue_jumps(_table(before, after), diameter_um=D, cage_min_change=cage)
+        assert reason == "" and set(cat.particle) == {above}
+        row = cat.iloc[0]
+        assert row.d_D == pytest.approx(0.27, abs=0.005) and row.ratio < 10
+
+
+def _neighbour_changes(before, after, k):
+    """Delaunay neighbours of bead k lost plus gained, from scipy directly (the reference)."""
+    from scipy.spatial import Delaunay
+
+    def nb(points):
+        tri = Delaunay(points)
+        indptr, indices = tri.vertex_neighbor_vertices
+        return set(indices[indptr[k]:indptr[k + 1]].tolist())
+
+    a, b = nb(before[:, ::-1]), nb(after[:, ::-1])
+    return len(a - b), len(b - a)
+
+
+def test_a_relative_candidate_below_a_quarter_diameter_needs_a_broken_cage():
+    rng = np.random.default_rng(4)
+    before, after, top = _two_layers(rng)
+    quiet = 6
+    after[quiet] = before[quiet] + np.array([0.0, 0.14, -0.17]) * D   # 0.22 D: ~70x its layer's mean
+    table = _table(before, after)
+    lost, gained = _neighbour_changes(before, after, quiet)
+    assert lost + gained >= 2                          # this move changes the bead's cage
+    cat, _ = catalogue_jumps(table, diameter_um=D)
+    row = cat.set_index("particle").loc[quiet]
+    assert (row.neighbours_lost, row.neighbours_gained) == (lost, gained)
+    # the same move, asked for more cage change than it makes: a candidate, but no jump
+    cat, reason = catalogue_jumps(table, diameter_um=D, cage_min_change=lost + gained + 1)
+    assert quiet not in set(cat.particle)
+    assert cat.empty and reason == "displacement candidates found, but none broke its cage"

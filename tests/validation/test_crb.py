@@ -81,3 +81,38 @@ def test_the_tracker_fit_does_not_beat_the_bound():
     assert np.all(ratio > 0.8 - tol), ratio
     print("var / CRB^2 (z, y, x):", ratio, "CRB um:", crb)
     assert ratio.mean() > 0.8 and ratio.mean() < 1.6, ratio
+
+
+def test_the_renderers_noise_is_the_variance_the_bound_assumes():
+    """Fluid only: the ADU variance is gain^2 (lambda + read_noise^2) + 1/12 (rounding), lambda = photons (1 + B)."""
+    p, win, _, _, _ = _scene(SMALL, None, None, None, SMALL.quadrature)
+    img = render_image(np.zeros((0, 3)), np.zeros(0), SMALL.replace(container_diameter_um=None), win).astype(float)
+    lam = SMALL.photons * (1.0 + SMALL.background)
+    want = SMALL.gain ** 2 * (lam + SMALL.read_noise_e ** 2) + 1.0 / 12.0
+    assert img.size > 20000
+    assert img.mean() == pytest.approx(SMALL.offset_adu + SMALL.gain * lam, rel=2e-3)
+    assert img.var() == pytest.approx(want, rel=0.04)      # 4 % ~ 4 sd of a sample variance of 20k voxels
+
+
+def test_the_bound_equals_a_brute_force_fisher_sum():
+    """The centre bound of an isolated bead (no nuisance) from a Fisher sum written out here."""
+    p, win, c, R, _ = _scene(SMALL, None, None, None, 6)
+    vox = np.asarray(SMALL.voxel_um, float)
+
+    def electrons(centre):
+        return (render_image(centre[None], np.array([R]), p, win, check=False).astype(float) - p.offset_adu) / p.gain
+
+    lam = electrons(c)
+    J = []
+    for axis in range(3):
+        h = np.zeros(3)
+        h[axis] = 0.1 * vox[axis]
+        J.append(((electrons(c + h) - electrons(c - h)) / (2 * h[axis])).ravel())
+    J = np.array(J)
+    var = lam.ravel() + SMALL.read_noise_e ** 2 + 1.0 / (12.0 * SMALL.gain ** 2)   # shot + read + rounding
+    F = (J / var) @ J.T
+    brute = np.sqrt(np.diag(np.linalg.inv(F)))
+    np.testing.assert_allclose(crb_centre(SMALL, nuisance=False), brute, rtol=1e-6)
+    # without the read noise the bound would come out smaller by more than 10 %: the sum above would see it
+    pure = np.sqrt(np.diag(np.linalg.inv((J / lam.ravel()) @ J.T)))
+    assert np.all(pure < 0.9 * brute)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 
 import numpy as np
@@ -135,19 +136,27 @@ def test_same_seed_same_bytes_other_seed_differs(beads):
     assert render_image(c, r, p, WIN, tap=8).tobytes() != a.tobytes()
 
 
-def test_same_bytes_whatever_the_thread_count(beads):
-    import numba
-
+def test_same_bytes_whatever_the_thread_count(beads, with_two_threads, tmp_path):
     c, r = beads
+    np.save(tmp_path / "c.npy", c)
+    np.save(tmp_path / "r.npy", r)
+    out = with_two_threads(f"""
+import hashlib, numba, numpy as np
+from tapjump.simulation.render import RenderParams, Window, render_image
+c, r = np.load({str(tmp_path / "c.npy")!r}), np.load({str(tmp_path / "r.npy")!r})
+p = RenderParams.preset("lowsnr", container_diameter_um=None)
+win = Window{(WIN.x_um, WIN.y_um, WIN.z_um)!r}
+digests = []
+for threads in (2, 1):
+    numba.set_num_threads(threads)
+    digests.append(hashlib.sha256(render_image(c, r, p, win, tap=2).tobytes()).hexdigest())
+print(numba.config.NUMBA_NUM_THREADS, digests[0] == digests[1], digests[0])
+""")
+    threads, same, digest = out.split()
+    assert (threads, same) == ("2", "True")
+    # and this process, whatever its thread count, renders the same bytes
     p = RenderParams.preset("lowsnr", container_diameter_um=None)
-    a = render_image(c, r, p, WIN, tap=2)
-    old = numba.get_num_threads()
-    numba.set_num_threads(1)
-    try:
-        b = render_image(c, r, p, WIN, tap=2)
-    finally:
-        numba.set_num_threads(old)
-    assert a.tobytes() == b.tobytes()
+    assert hashlib.sha256(render_image(c, r, p, WIN, tap=2).tobytes()).hexdigest() == digest
 
 
 def test_saturation_and_8bit():

@@ -2,7 +2,6 @@
 
 import math
 
-import numba
 import numpy as np
 import pytest
 
@@ -61,6 +60,11 @@ def _check_packing(cfg, state):
     assert gap >= -2e-9, gap  # no pair closer than 2R (1 - 1e-9)
     assert zgap >= 0.0
     assert np.all((state.pos[:, :2] >= 0) & (state.pos[:, :2] < cfg.box))
+    # the same in plain numpy, every pair at its nearest periodic image (not the kernel's cell lists)
+    d = state.pos[:, None, :] - state.pos[None, :, :]
+    d[..., :2] -= cfg.box * np.round(d[..., :2] / cfg.box)
+    r = np.linalg.norm(d, axis=2)[np.triu_indices(len(state.pos), 1)]
+    assert r.min() >= 2.0 * (1 - 1e-9) and state.pos[:, 2].min() >= 1.0 - 1e-9
 
 
 def test_initial_packing_is_settled_and_loose():
@@ -76,13 +80,18 @@ def test_initial_packing_is_settled_and_loose():
 def test_taps_keep_hard_sphere_constraints_and_supports(skin):
     cfg, state, _ = _small(eps=0.05, skin=skin)
     for _ in range(5):
+        pre = state.unwrapped(cfg.box)
         r = do_tap(cfg, state)
         _check_packing(cfg, state)
         assert not r.row["capped"]
         assert r.row["min_gap_R"] >= -2e-9
         assert r.row["unsupported"] == 0
         assert K.unsupported(state.pos, cfg.box, cell_columns(cfg)) == 0
-        assert 0 < r.row["mean_disp_D"] < 0.5
+        # the mean per-tap displacement, in D (= 2 R), as numpy measures it from the two packings ...
+        mean_D = np.linalg.norm(state.unwrapped(cfg.box) - pre, axis=1).mean() / 2.0
+        assert r.row["mean_disp_D"] == pytest.approx(mean_D, rel=1e-12)
+        # ... is cage motion: 0.004-0.007 D in these early taps of a loose packing (0.002-0.004 D in the paper)
+        assert 0.002 < r.row["mean_disp_D"] < 0.02
 
 
 def test_eps_zero_leaves_a_settled_packing_unchanged():
@@ -111,16 +120,21 @@ def test_shift_by_a_box_period_gives_the_same_tap():
     assert r1.row == pytest.approx(r2.row, rel=1e-12, abs=1e-15)  # displacements from x + L
 
 
-def test_bit_identical_with_one_and_two_threads():
-    res = []
-    for threads in (1, min(2, numba.config.NUMBA_NUM_THREADS)):
-        numba.set_num_threads(threads)
-        cfg, state, _ = _small(noise=0.5, seed=11)
-        for _ in range(3):
-            do_tap(cfg, state)
-        res.append(state.pos.copy())
-    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
-    np.testing.assert_array_equal(res[0], res[1])
+def test_bit_identical_with_one_and_two_threads(with_two_threads):
+    out = with_two_threads("""
+import numba, numpy as np
+from tapjump.simulation.simulator.tap import SimConfig, do_tap, initial_packing
+res = []
+for threads in (1, 2):
+    numba.set_num_threads(threads)
+    cfg = SimConfig(n=160, box=8.0, seed=11, noise=0.5)
+    state, _ = initial_packing(cfg)
+    for _ in range(3):
+        do_tap(cfg, state)
+    res.append(state.pos.copy())
+print(numba.get_num_threads(), np.array_equal(res[0], res[1]), bool(np.abs(res[0] - res[0][0]).max() > 0))
+""")
+    assert out.split() == ["2", "True", "True"]    # two threads ran, the same bits, a real packing
 
 
 def _kernel_taps(pos, L, nc, skin, taps, noise, inhibit):
@@ -249,3 +263,33 @@ def test_a_tap_stopped_at_the_sweep_cap_warns_and_is_counted():
     with pytest.warns(SimulationWarning, match="sweep cap"):
         res = do_tap(cfg, state)
     assert res.row["capped"] and res.row["sweeps"] == 3
+
+
+@pytest.mark.parametrize("eps", [0.05, 0.2])
+def test_the_dilation_stretches_heights_above_the_floor_contact_by_one_plus_eps(eps):
+    """A vertical column of touching spheres, one sweep: each sphere was lifted to 1 + 2k (1 + eps) and has
+    then fallen freely by one step (the gaps, 2 eps R, exceed the step); the floor sphere stays at z = 1."""
+    from tapjump.simulation.simulator.tap import SimulationWarning
+
+    n, step = 5, 0.02
+    cfg = SimConfig(n=n, box=8.0, eps=eps, seed=0, noise=0.0, step=step, max_sweeps=1)
+    k = np.arange(n)
+    pos = np.column_stack([np.full(n, 4.0), np.full(n, 4.0), 1.0 + 2.0 * k])
+    state = State(0, pos.copy(), np.zeros((n, 2), np.int32))
+    with pytest.warns(SimulationWarning, match="sweep cap"):   # stopped after one sweep on purpose
+        do_tap(cfg, state)
+    want = np.where(k == 0, 1.0, 1.0 + 2.0 * k * (1.0 + eps) - step)
+    np.testing.assert_allclose(state.pos[:, 2], want, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(state.pos[:, :2], pos[:, :2])   # straight down
+
+
+def test_a_column_tapped_to_the_end_comes_back_to_rest():
+    n = 5
+    cfg = SimConfig(n=n, box=8.0, eps=0.2, seed=0, noise=0.0)
+    k = np.arange(n)
+    pos = np.column_stack([np.full(n, 4.0), np.full(n, 4.0), 1.0 + 2.0 * k])
+    state = State(0, pos.copy(), np.zeros((n, 2), np.int32))
+    res = do_tap(cfg, state)
+    np.testing.assert_allclose(state.pos, pos, atol=1e-9)
+    # the top sphere falls 2 (n - 1) eps = 1.6 R in steps of 0.02 R, then one sweep finds nobody moving
+    assert 80 <= res.row["sweeps"] <= 82 and not res.row["capped"]

@@ -6,7 +6,6 @@ import json
 import math
 import os
 import shutil
-import time
 
 import numpy as np
 import pandas as pd
@@ -91,9 +90,8 @@ def quick(tmp_path_factory):
     from tapjump.cli import main
 
     out = tmp_path_factory.mktemp("paper") / "quick"
-    t0 = time.perf_counter()
     assert main(["paper", "--quick", "--out", str(out), "--workers", "2", "--no-progress"]) == 0
-    return out, time.perf_counter() - t0
+    return out
 
 
 def _phi(out, mode, seed) -> pd.DataFrame:
@@ -101,8 +99,11 @@ def _phi(out, mode, seed) -> pd.DataFrame:
 
 
 def test_quick_writes_every_output(quick):
-    out, seconds = quick
-    assert seconds < 180  # ~15-40 s on 2 cores; the segment's tracker is given the PSF (estimating it takes minutes)
+    out = quick
+    # the segment's tracker is given the renderer's PSF (estimating it would take minutes)
+    render = json.loads((out / "segment" / "images" / "render.json").read_text())
+    tracker = json.loads((out / "segment" / "track" / "parts" / "config.json").read_text())
+    assert tracker["psf_sigma_um"] == [render["psf_sigma_z_um"], render["psf_sigma_xy_um"]]
     for name in ("report.md", "paper.json", "results.json", "phi_table.csv"):
         assert (out / name).is_file()
     for fig in ("phi", "dx_hist", "trajectory", "jumps", "msd"):
@@ -117,7 +118,7 @@ def test_quick_writes_every_output(quick):
 
 def test_runs_ran_in_parallel(quick):
     """Two workers share the four runs (dask's default batching would hand them all to one worker)."""
-    out, _ = quick
+    out = quick
     ran = json.loads((out / "results.json").read_text())["simulated_this_call"]
     assert len(ran) == 4 and all(r["after"] == "done" for r in ran)
     pids = {r["pid"] for r in ran}
@@ -125,7 +126,7 @@ def test_runs_ran_in_parallel(quick):
 
 
 def test_phi_table_equals_phi_csv(quick):
-    out, _ = quick
+    out = quick
     table = pd.read_csv(out / "phi_table.csv")
     report = (out / "report.md").read_text()
     assert sorted(table["tap"].unique()) == [0, 1, 10, 40]
@@ -144,7 +145,7 @@ def test_phi_table_equals_phi_csv(quick):
 
 
 def test_final_phi_difference_and_its_wording(quick):
-    out, _ = quick
+    out = quick
     # 40 taps: the last 1% is round(0.4) -> at least 1 tap, i.e. taps 39..40
     fin = {m: [_phi(out, m, s)["phi_bulk"].to_numpy()[39:].mean() for s in range(2)] for m in MODES}
     d = np.mean(fin["jumps"]) - np.mean(fin["inhibit"])
@@ -161,7 +162,7 @@ def test_final_phi_difference_and_its_wording(quick):
 
 
 def test_jump_counts_equal_phi_csv(quick):
-    out, _ = quick
+    out = quick
     res = json.loads((out / "results.json").read_text())
     for mode in MODES:
         tot = [int(_phi(out, mode, s)["jumps_025"].sum()) for s in range(2)]
@@ -175,7 +176,7 @@ def test_jump_counts_equal_phi_csv(quick):
 
 
 def test_jump_regions_add_up_to_the_jump_count(quick):
-    out, _ = quick
+    out = quick
     res = json.loads((out / "results.json").read_text())
     for mode in MODES:
         M = res["summary"]["modes"][mode]
@@ -199,7 +200,7 @@ def test_jump_regions_add_up_to_the_jump_count(quick):
 
 
 def test_segment_rendered_and_tracked(quick):
-    out, _ = quick
+    out = quick
     seg = json.loads((out / "results.json").read_text())["segment"]
     assert seg is not None and seg["preset"] == "realistic"
     assert len(seg["taps"]) == 3 and seg["n_beads"] > 5
@@ -211,7 +212,7 @@ def test_segment_rendered_and_tracked(quick):
 
 
 def test_rerun_skips_finished_runs(quick):
-    out, _ = quick
+    out = quick
     stamps = {p: p.stat().st_mtime_ns for p in (out / "runs").glob("*/phi.csv")}
     table = run_simulations(PaperConfig.quick_config(), out, workers=2, progress=False)
     assert (table["before"] == "done").all() and (table["seconds"] == 0).all()
@@ -219,7 +220,7 @@ def test_rerun_skips_finished_runs(quick):
 
 
 def test_report_from_finished_runs_names_the_missing(quick, tmp_path):
-    out, _ = quick
+    out = quick
     copy = tmp_path / "copy"
     shutil.copytree(out, copy, ignore=shutil.ignore_patterns("segment"))
     cfg = PaperConfig.quick_config(seeds=3)
@@ -230,7 +231,7 @@ def test_report_from_finished_runs_names_the_missing(quick, tmp_path):
 
 
 def test_foreign_run_is_refused(quick, tmp_path):
-    out, _ = quick
+    out = quick
     p = tmp_path / "runs" / "jumps_seed0"
     shutil.copytree(run_dir(out, "jumps", 0), p)
     meta = json.loads((p / "run.json").read_text())
@@ -243,13 +244,18 @@ def test_foreign_run_is_refused(quick, tmp_path):
 def test_segment_retracked_after_a_tracker_change(quick, tmp_path):
     from tapjump.validation.paper.segment import render_and_track
 
-    out, _ = quick
+    out = quick
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
     saved = copy / "segment" / "track" / "parts" / "config.json"
     cfg = json.loads(saved.read_text())
     cfg["search_range_D"] = cfg["search_range_D"] + 0.01  # as if the tracker's defaults had changed
     saved.write_text(json.dumps(cfg))
+    images = sorted((copy / "segment" / "images").glob("*.tif"))
+    before = [(p.name, p.stat().st_ino, p.stat().st_mtime_ns) for p in images]
     info = render_and_track(PaperConfig.quick_config(), copy, run_dir(copy, "jumps", 0), progress=False)
     assert json.loads(saved.read_text())["search_range_D"] == pytest.approx(cfg["search_range_D"] - 0.01)
-    assert info["score"]["recall"] > 0.8 and info["render_s"] < 5  # images reused, taps tracked again
+    assert info["score"]["recall"] > 0.8                    # the taps were tracked again ...
+    after = [(p.name, p.stat().st_ino, p.stat().st_mtime_ns)
+             for p in sorted((copy / "segment" / "images").glob("*.tif"))]
+    assert images and after == before                       # ... from the same image files, not rendered again
