@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 
 def parse_voxel(text: str):
@@ -13,6 +14,10 @@ def parse_voxel(text: str):
         raise argparse.ArgumentTypeError(f"--voxel-um {text!r}: give three numbers dz,dy,dx in micrometres") from None
     if len(vals) != 3:
         raise argparse.ArgumentTypeError(f"--voxel-um {text!r}: give three numbers dz,dy,dx in micrometres")
+    if not all(math.isfinite(v) and v > 0 for v in vals[1:]) or not (math.isnan(vals[0]) or
+                                                                    (math.isfinite(vals[0]) and vals[0] > 0)):
+        raise argparse.ArgumentTypeError(f"--voxel-um {text!r}: voxel sizes must be positive numbers of "
+                                         "micrometres, e.g. 24,12,12 (dz may be nan for single sections)")
     return vals
 
 

@@ -60,6 +60,9 @@ def tiff_guard(path, what="read"):
     try:
         yield
     except SequenceError:
+        if trap.messages:   # the damage explains the error (e.g. a cut page chain makes the shape look wrong)
+            raise SequenceError(path, f"the TIFF file is damaged or truncated (tifffile: {trap.messages[0]})",
+                                "re-copy or re-export the file; a truncated transfer is the usual cause") from None
         raise
     except Exception as exc:  # a damaged file can surface as any error of tifffile or its codecs (zlib.error, ...)
         raise SequenceError(path, f"cannot {what} this TIFF file ({type(exc).__name__}: {exc})",
@@ -85,6 +88,7 @@ class TiffInfo:
     voxel_um: tuple    # (dz, dy, dx), NaN where unknown
     kind: str          # "imagej", "ome-tiff" or "tiff"
     memmappable: bool
+    assumed_z: bool = False   # a metadata-less 3D file: its leading axis read as Z
 
 
 def _check_page_header(page, counts, path) -> None:
@@ -254,10 +258,12 @@ def normalise_axes(axes: str, shape: tuple, path, *, explicit: bool) -> tuple[st
         if a not in "TCZYX":
             if s == 1:
                 continue
-            how = "pass axes='TZYX' (or 'TYX', 'ZYX', ...) to open_sequence" if not explicit else "use only T, C, Z, Y, X"
+            how = ("pass the stored order with --axes (command line, e.g. --axes TZYX for a file of taps of stacks, "
+                   "--axes CZYX for one tap with channels; Python: open_sequence(..., axes='TZYX'))"
+                   if not explicit else "use only the letters T, C, Z, Y, X")
             raise SequenceError(path, f"axis {a!r} of size {s} in axes {axes!r} has no known meaning",
                                 f"{how}, or write the file with axes metadata "
-                                "(tifffile.imwrite(..., imagej=True, metadata={'axes': 'TZYX'}))")
+                                "(tifffile.imwrite(..., imagej=True, metadata={'axes': 'ZYX'}))")
         keep_axes.append(a)
         keep_shape.append(s)
     ax = "".join(keep_axes)
@@ -282,10 +288,23 @@ def inspect_tiff(path: Path, *, axes: str | None = None) -> TiffInfo:
             series = tif.series[0]
             _check_complete(tif, series, path)
             raw_axes, raw_shape = series.axes, tuple(series.shape)
+            assumed_z = False
+            if not axes and tif.is_shaped and len(raw_axes) >= 2 and set(raw_axes) <= set("QIYX"):
+                # tifffile's own files store planes of shape[-2:]; its axis guess moves Y and X where a
+                # dimension has size 1 ('YQX' for (2, 1, 1)): the last two are the image rows and columns
+                raw_axes = "Q" * (len(raw_axes) - 2) + "YX"
+            if not axes and len(raw_axes) == 3 and raw_axes[1:] == "YX" and raw_axes[0] in "IQ" \
+                    and raw_shape[0] > 1:
+                # a plain 3D TIFF without axis metadata (tifffile.imwrite(path, stack)'s default): a stack
+                raw_axes, assumed_z = "Z" + raw_axes[1:], True
             if axes:
                 raw_axes = axes.upper()
-                if len(axes) != len(raw_shape) and len(axes) == len(series.get_shape(False)):
-                    raw_shape = tuple(series.get_shape(False))
+                full_axes = series.get_axes(False)
+                if len(axes) != len(raw_shape) and len(axes) == len(full_axes):
+                    # unit dimensions tifffile squeezed away: the letters apply to the full shape, provided the
+                    # image rows and columns fall where the file stores them
+                    if all(raw_axes.find(a) == full_axes.find(a) for a in "YX"):
+                        raw_shape = tuple(series.get_shape(False))
             ax, shape = normalise_axes(raw_axes, raw_shape, path, explicit=axes is not None)
             page = series.pages[0] if series.pages else tif.pages[0]
             if tif.is_ome:
@@ -302,7 +321,7 @@ def inspect_tiff(path: Path, *, axes: str | None = None) -> TiffInfo:
     if dtype.kind not in "uif" or dtype.itemsize > 8:
         raise SequenceError(path, f"pixel type {dtype} is not a grey-level type",
                             "export single-channel integer or float images")
-    return TiffInfo(raw_axes, raw_shape, ax, shape, dtype, vox, kind, memmappable)
+    return TiffInfo(raw_axes, raw_shape, ax, shape, dtype, vox, kind, memmappable, assumed_z)
 
 
 def select_planes(arr, info: TiffInfo, *, t: int, channel: int | None) -> np.ndarray:
@@ -452,8 +471,10 @@ def open_tiff_folder(folder: Path, *, axes: str | None):
             raise SequenceError(f, f"a per-tap file holds several time points (axes {info.axes!r})",
                                 "keep one tap per file, or open the multi-dimensional file on its own")
         if "C" in info.axes and info.shape[info.axes.index("C")] > 1:
-            raise SequenceError(f, "per-tap files with several channels are not supported",
-                                "export the fluid channel only")
+            raise SequenceError(f, f"per-tap files with several channels are not supported (axes {info.raw_axes!r}, "
+                                f"shape {info.raw_shape})",
+                                "export the fluid channel only; if the planes are the Z slices of one stack "
+                                "(a 3- or 4-slice stack is often stored as RGB), pass --axes ZYX")
     def spatial(info):
         return tuple(s for a, s in zip(info.axes, info.shape) if a in "ZYX")
     for f, info in zip(files, infos):

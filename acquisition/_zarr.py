@@ -91,6 +91,38 @@ class ZarrSource(_Source):
             out[tuple(dst)] = arr[tuple(sub)]
         return out
 
+    def _check_blosc_chunks(self, arr, key, i):
+        """Refuse a tap whose Blosc chunk files are shorter or longer than their headers say.
+
+        Blosc decodes a cut buffer without an error, into garbage; its header
+        (bytes 12-15) holds the compressed size, so a cut chunk is seen before
+        it is decoded.  Only local directory stores are checked.
+        """
+        meta = arr.metadata
+        if "blosc" not in repr(getattr(meta, "codecs", None) or getattr(meta, "compressor", None)).lower():
+            return
+        root = self.path / self._array_path if self._array_path else self.path
+        if not root.is_dir() or not hasattr(meta, "encode_chunk_key"):
+            return
+        import itertools
+
+        ranges = [[k // c] if isinstance(k, (int, np.integer)) else range(n)
+                  for k, c, n in zip(key, arr.chunks, arr.cdata_shape)]
+        for coords in itertools.product(*ranges):
+            f = root / meta.encode_chunk_key(tuple(int(c) for c in coords))
+            try:
+                with open(f, "rb") as fh:
+                    head = fh.read(16)
+                size = f.stat().st_size
+            except FileNotFoundError:
+                raise SequenceError(self.path, f"tap image {i}: chunk {f.relative_to(self.path)} is missing",
+                                    "re-convert the store from the original files") from None
+            if len(head) < 16 or int.from_bytes(head[12:16], "little") != size:
+                raise SequenceError(self.path, f"tap image {i}: chunk {f.relative_to(self.path)} is cut or damaged "
+                                    f"({size} bytes where its header says "
+                                    f"{int.from_bytes(head[12:16], 'little') if len(head) >= 16 else '?'})",
+                                    "re-copy the store, or re-convert it from the original files")
+
     def read(self, i: int) -> np.ndarray:
         arr = self._array()
         key, kept = [], []
@@ -106,6 +138,7 @@ class ZarrSource(_Source):
                 key.append(0)
         import zarr
 
+        self._check_blosc_chunks(arr, key, i)
         try:
             # One decode thread: zarr's default pool keeps a malloc arena per thread, which grows the
             # resident memory by several chunks; parallel work goes over taps (dask), not within one.

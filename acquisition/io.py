@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tapjump.errors import SequenceError
+from tapjump.errors import SequenceError, note
 
 from . import _tiff, _zarr
 from ._vendor import open_vendor
@@ -48,6 +48,16 @@ def _vec3(value, name):
     if len(vals) != 3:
         raise SequenceError(None, f"{name}={value!r} has {len(vals)} values, not 3", f"give {name} as (dz, dy, dx)")
     return vals
+
+
+def _as_given(vec):
+    """A vector option as the caller gave it, JSON-ready (the checks come later, with their messages)."""
+    if vec is None:
+        return None
+    try:
+        return [float(v) for v in vec]
+    except (TypeError, ValueError):
+        return repr(vec)
 
 
 def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float | None = None,
@@ -92,6 +102,8 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
     path = Path(path)
     if not path.exists():
         raise SequenceError(path, "no such file or folder", "check the path")
+    given = {"voxel_um": _as_given(voxel_um), "axes": axes, "channel": channel, "diameter_um": diameter_um,
+             "origin_um": _as_given(origin_um), "z_scale": z_scale}   # checked below, recorded as given
     side_path = _sidecar_for(path)
     side = read_sidecar(side_path) if side_path else {}
     if axes is not None and not isinstance(axes, str):
@@ -99,6 +111,7 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
 
     file_origin = None
     extra: dict = {}
+    notes = []
     if path.is_dir() and _zarr.is_zarr(path):
         src, extra, file_voxel, file_origin, kind, ax, shape = _zarr.open_zarr(path, axes=axes)
         n_c = shape[ax.index("C")] if "C" in ax else 1
@@ -106,12 +119,19 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
     elif path.is_dir():
         src, file_taps, file_voxel, kind = _tiff.open_tiff_folder(path, axes=axes)
         n_c = 1
+        if src.infos[0].assumed_z:
+            notes.append(f"the TIFF files carry no axis metadata: each is read as one stack of "
+                         f"{src.shape[0]} slices (Z, Y, X), z index 0 lowest; if that is wrong, give the order "
+                         "with --axes")
     elif path.suffix.lower() in _tiff.TIFF_SUFFIXES:
         info = _tiff.inspect_tiff(path, axes=axes)
         src = _tiff.TiffFileSource(path, info, channel=None)
         file_voxel, kind, file_taps = info.voxel_um, info.kind, None
         ax, shape = info.axes, info.shape
         n_c = shape[ax.index("C")] if "C" in ax else 1
+        if info.assumed_z:
+            notes.append(f"the file carries no axis metadata: its {shape[0]} planes are read as the slices of one "
+                         "stack (Z, Y, X), z index 0 lowest: one tap; if they are taps, pass --axes TYX")
     elif path.suffix.lower() in (".lif", ".czi"):
 
         return open_vendor(path, voxel_um=voxel_um, diameter_um=diameter_um, channel=channel, side=side)
@@ -205,5 +225,9 @@ def open_sequence(path: str | os.PathLike, *, voxel_um=None, diameter_um: float 
         diameter_um=None if diameter_um is None else float(diameter_um), z_scale=float(z_scale),
         z_direction=z_dir, channel=channel, gamma=gamma, container=container,
         z_floor_um=side.get("z_floor_um", extra.get("z_floor_um")), source=kind, provenance=provenance,
+        reading=given,
+        notes=tuple(notes),
     )
+    for n in notes:
+        note(f"{path}: {n}")
     return TapSequence(src, meta, taps, missing_taps=missing)

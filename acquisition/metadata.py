@@ -123,6 +123,12 @@ class SequenceMeta:
         ``"imagej"``, ``"zarr"``, ``"ome-zarr"``).
     provenance : dict
         Free-form provenance (file names, renderer parameters, ...).
+    reading : dict
+        The options the sequence was opened with (``voxel_um``, ``axes``,
+        ``channel``, ...; None where not given), so that later commands can
+        reopen it the same way.
+    notes : tuple of str
+        How choices the metadata left open were made (:class:`~tapjump.errors.ReadingNote`).
     """
 
     voxel_um: tuple[float, float, float]
@@ -136,6 +142,8 @@ class SequenceMeta:
     z_floor_um: float | None = None
     source: str = ""
     provenance: dict = dataclasses.field(default_factory=dict)
+    reading: dict = dataclasses.field(default_factory=dict)
+    notes: tuple = ()
 
     def to_sidecar(self, taps=None) -> dict:
         """The ``sequence.json`` dictionary (z-up storage, nominal step = actual)."""

@@ -22,7 +22,7 @@ def _analyze(args) -> int:
     base.update(over)
     cfg = AnalysisConfig.from_dict(base)
     res = analyze(args.dir, args.out, config=cfg, taplog=args.taplog, sequence=args.seq, progress=not args.quiet,
-                  gallery=not args.no_gallery)
+                  gallery=not args.no_gallery, overwrite=args.overwrite)
     s = res.summary
     print(f"{s['n_images']} images, {s['n_particles']} beads; {s['jumps']['n_jumps']} jumps "
           f"({s['jumps']['source'].split(' (')[0]})")
@@ -46,7 +46,9 @@ def register(sub) -> None:
                                    "fraction and cage breaks, a gallery of every jump and one report, from the output "
                                    "of `tapjump track` (or a simulation run, or a rendered sequence's truth).")
     p.add_argument("dir", help="output folder of tapjump track (or a simulation run / rendered sequence folder)")
-    p.add_argument("--out", help="output folder (default DIR/analysis)")
+    p.add_argument("--out", help="output folder, new or empty (default DIR/analysis); never DIR itself")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier `tapjump analyze` output in --out made from other inputs or settings")
     p.add_argument("--taplog", help="accelerometer log (CSV): Gamma per tap for the jump rate")
     p.add_argument("--seq", help="the image sequence, when not where DIR/run.json says")
     p.add_argument("--diameter-um", type=float, help="bead diameter D in µm (default from run.json, else 600)")

@@ -9,6 +9,7 @@ diameter, and where they exist the image sequence and the per-tap Gamma.
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import pandas as pd
 from tapjump.conventions import DIAMETER_UM
 from tapjump.errors import SequenceError
 
-__all__ = ["Experiment", "load_experiment", "trajectories", "POSITION_KEYS"]
+__all__ = ["Experiment", "load_experiment", "open_images", "trajectories", "POSITION_KEYS"]
 
 #: Columns every positions table handed to the analysis carries.
 POSITION_KEYS = ["tap", "particle", "x_um", "y_um", "z_um"]
@@ -55,6 +56,9 @@ class Experiment:
     missing_sequence : str or None
         The image sequence the tracker's ``run.json`` names when it is not there (moved or on
         another machine).
+    reading : dict
+        The options ``tapjump track`` opened the sequence with (``--voxel-um``, ``--axes``,
+        ``--channel``, ...), so the images are read again the same way.
     """
 
     positions: pd.DataFrame
@@ -68,6 +72,7 @@ class Experiment:
     z_floor_um: float | None = None
     files: list = field(default_factory=list)
     missing_sequence: str | None = None
+    reading: dict = field(default_factory=dict)
 
     @property
     def taps(self) -> np.ndarray:
@@ -109,12 +114,34 @@ def _read_json(path: Path) -> dict:
                             "re-run the stage that wrote the folder (the sidecar is truncated or missing)") from None
 
 
-def _gamma_from_sequence(seq_path: Path) -> pd.DataFrame | None:
-    """``tap, gamma, lift_off`` from the sequence's metadata (any format acquisition reads), or None."""
-    from tapjump.acquisition import open_sequence
+def open_images(path, reading: dict | None = None):
+    """Open an image sequence with the reading options a tracker run recorded (None-valued ones left out).
 
+    Parameters
+    ----------
+    path : path-like
+        The sequence.
+    reading : dict, optional
+        ``run.json``'s ``input.reading``: ``voxel_um``, ``axes``, ``channel``, ``diameter_um``,
+        ``origin_um``, ``z_scale``.
+
+    Returns
+    -------
+    TapSequence
+    """
+    from tapjump.acquisition import open_sequence
+    from tapjump.errors import notes_to
+
+    keys = ("voxel_um", "axes", "channel", "diameter_um", "origin_um", "z_scale")
+    kw = {k: v for k, v in (reading or {}).items() if k in keys and v is not None}
+    with notes_to(lambda message: None):   # the notes were given when the sequence was tracked
+        return open_sequence(path, **kw)
+
+
+def _gamma_from_sequence(seq_path: Path, reading: dict | None = None) -> pd.DataFrame | None:
+    """``tap, gamma, lift_off`` from the sequence's metadata (any format acquisition reads), or None."""
     try:
-        seq = open_sequence(seq_path)
+        seq = open_images(seq_path, reading)
     except SequenceError:
         return None
     g = seq.meta.gamma
@@ -167,10 +194,14 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
         catalogue = _read_table(jp) if jp.is_file() else None
         D = float(diameter_um or meta.get("diameter_um") or DIAMETER_UM)
         inp = (meta.get("input") or {}).get("path")
+        rel = (meta.get("input") or {}).get("path_from_out")
         if inp:
-            for cand in (Path(inp), path / inp):     # as written, or relative to the tracked folder
+            # where it lies from the tracked folder (both moved together), else as written (resolved at track time)
+            # (a relative path is never taken from the current directory: an older run.json's relative path is
+            # tried from the tracked folder)
+            for cand in ([path / rel] if rel else []) + [Path(inp) if Path(inp).is_absolute() else path / inp]:
                 if cand.exists():
-                    seq_path = cand
+                    seq_path = Path(os.path.normpath(cand))
                     break
             else:
                 missing_seq = str(inp)
@@ -210,10 +241,16 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
             raise SequenceError(seq_path, "the image sequence does not exist",
                                 "give the folder or file `tapjump track` read (or leave --seq out)")
     _check_columns(pos, path, "positions table")
+    if len(pos) == 0:
+        why = "; ".join((meta.get("diagnoses") or [])) or (meta.get("summary") or {}).get("empty_catalogue_reason")
+        raise SequenceError(path, "the positions table holds no bead: there is nothing to analyse"
+                            + (f" (the tracker said: {why})" if why else ""),
+                            "check the images and the tracking settings (run.json), then track again")
     pos = pos.sort_values(["tap", "particle"], kind="stable").reset_index(drop=True)
     pos["tap"] = pos["tap"].astype(np.int64)
     pos["particle"] = pos["particle"].astype(np.int64)
-    gamma = _gamma_from_sequence(seq_path) if seq_path is not None else None
+    reading = dict((meta.get("input") or {}).get("reading") or {}) if kind == "tracked" else {}
+    gamma = _gamma_from_sequence(seq_path, reading) if seq_path is not None else None
     if path.is_file():
         files = [path]
     else:
@@ -221,7 +258,7 @@ def load_experiment(path, *, diameter_um: float | None = None, sequence=None) ->
                  "sequence.json"), "simulation": ("run.json", "jumps.parquet")}[kind]
         files = [path / n for n in names if (path / n).is_file()]
     return Experiment(pos, catalogue, D, kind, path, seq_path, gamma, meta,
-                      None if z_floor is None else float(z_floor), files, missing_seq)
+                      None if z_floor is None else float(z_floor), files, missing_seq, reading)
 
 
 def trajectories(positions: pd.DataFrame) -> pd.DataFrame:

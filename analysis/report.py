@@ -42,7 +42,7 @@ from . import jumpstats, plots, vanhove, voronoi
 from . import msd as msdmod
 from .config import AnalysisConfig
 from .gallery import gallery as draw_gallery
-from .io import Experiment, load_experiment, trajectories
+from .io import Experiment, load_experiment, open_images, trajectories
 
 __all__ = ["analyze", "AnalysisResult"]
 
@@ -363,7 +363,7 @@ def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list,
 
 
 def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None, sequence=None,
-            progress: bool = True, gallery: bool = True, overwrite: bool = True) -> AnalysisResult:
+            progress: bool = True, gallery: bool = True, overwrite: bool = False) -> AnalysisResult:
     """Analyse a tracked tap sequence: tables, figures, gallery and report in one folder.
 
     Parameters
@@ -372,7 +372,9 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
         Output folder of ``tapjump track`` (or a simulation run directory, or a rendered sequence with
         ``truth.parquet``; see :func:`tapjump.analysis.load_experiment`).
     out : path-like, optional
-        Output folder (default ``path/analysis``); written atomically.
+        Output folder (default ``path/analysis``); written atomically.  It must
+        be new, empty, or this command's earlier output (a folder with its
+        ``tapjump.json`` manifest); never the input or a folder above it.
     config : AnalysisConfig, optional
         Parameters (saved as ``analysis.json``).
     taplog : path-like, optional
@@ -384,7 +386,8 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
     gallery : bool
         Draw the jump gallery.
     overwrite : bool
-        Replace an existing output folder.
+        Replace this command's earlier output made from other inputs or settings
+        (without it such a folder is refused, with the differences).
 
     Returns
     -------
@@ -398,6 +401,7 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
         Bad parameters.
     """
     from tapjump.files import atomic_path
+    from tapjump.outputs import claim_output, fingerprint, make_manifest, write_manifest
 
     cfg = config or AnalysisConfig()
     if not isinstance(cfg, AnalysisConfig):
@@ -409,13 +413,19 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
     if taplog is not None and not Path(taplog).is_file():
         raise SequenceError(taplog, "the accelerometer log does not exist", "give the CSV written by the "
                             "accelerometer (time and acceleration columns) or leave --taplog out")
+    inputs = {"files": {f.name: next(iter(fingerprint(f).values())) for f in exp.files},
+              "taplog": None if taplog is None else next(iter(fingerprint(taplog).values())),
+              "sequence": None if exp.sequence_path is None else str(Path(exp.sequence_path).resolve())}
+    manifest = make_manifest("analyze", inputs, {"config": cfg.to_dict(), "gallery": bool(gallery)})
+    manifest["paths"] = {"input": str(path.resolve())}
+    claim_output(out, manifest, overwrite=overwrite, inputs=[path] + ([exp.sequence_path] if exp.sequence_path
+                                                                       else []))
     tables, summary, notes = compute(exp, cfg, taplog=taplog, progress=progress)
     D = summary["diameter_um"]
     seq = None
     if exp.sequence_path is not None and gallery:
-        from tapjump.acquisition import open_sequence
         try:
-            seq = open_sequence(exp.sequence_path)
+            seq = open_images(exp.sequence_path, exp.reading)
         except SequenceError as exc:
             notes.append(f"the images at {exp.sequence_path} cannot be read ({exc.problem}): gallery without slices")
     elif gallery and exp.missing_sequence:
@@ -425,7 +435,7 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
         notes.append("no images known for these positions: the gallery shows trajectories only")
     figures = []
     hashes = _hashes(exp.files + ([Path(taplog)] if taplog is not None else []))
-    with atomic_path(out, overwrite=overwrite) as tmp:
+    with atomic_path(out, overwrite=True) as tmp:   # claim_output has checked that out may be replaced
         tmp.mkdir(parents=True)
         for name, df in tables.items():
             _write_table(df, tmp, name)
@@ -448,9 +458,10 @@ def analyze(path, out=None, *, config: AnalysisConfig | None = None, taplog=None
         (tmp / "report.md").write_text(_report(exp, cfg, tables, summary, notes, figures, taplog, gal, hashes))
         side = {"software": {"name": "tapjump", "version": _software()}, "config": cfg.to_dict(),
                 "input": {"path": str(exp.path), "kind": exp.kind, "hashes": hashes,
-                          "sequence": None if exp.sequence_path is None else str(exp.sequence_path),
+                          "sequence": None if exp.sequence_path is None else str(Path(exp.sequence_path).resolve()),
                           "taplog": None if taplog is None else str(taplog)},
                 "units": {"length": "um", "msd_D2": "bead diameters squared", "lag": "taps"},
                 "summary": summary, "notes": notes}
         (tmp / "analysis.json").write_text(json.dumps(_jsonable(side), indent=2))
+        write_manifest(tmp, manifest)
     return AnalysisResult(out, tables, summary, notes, exp, cfg, figures)

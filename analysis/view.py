@@ -15,7 +15,7 @@ import pandas as pd
 from tapjump.conventions import DIAMETER_UM
 from tapjump.errors import ParameterError
 
-from .io import load_experiment
+from .io import load_experiment, open_images
 
 __all__ = ["layer_data", "view", "NAPARI_MISSING"]
 
@@ -101,11 +101,9 @@ def view(path, *, sequence=None) -> None:
         import napari
     except ImportError:
         raise ParameterError(NAPARI_MISSING) from None
-    from tapjump.acquisition import open_sequence
-
 
     exp = load_experiment(path, sequence=sequence)
-    seq = open_sequence(exp.sequence_path) if exp.sequence_path is not None else None
+    seq = open_images(exp.sequence_path, exp.reading) if exp.sequence_path is not None else None
     viewer = napari.Viewer(title=f"tapjump: {exp.path}")
     for data, kw, kind in layer_data(exp.positions, seq=seq, catalogue=exp.catalogue, diameter_um=exp.diameter_um):
         getattr(viewer, f"add_{kind}")(data, **kw)

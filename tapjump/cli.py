@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 from importlib.metadata import PackageNotFoundError, version
 
@@ -54,16 +55,45 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_NEGATIVE = re.compile(r"^-\d[\d.eE+-]*(,[-\d.eE+]*)*$")
+
+
+def _join_negative_values(parser: argparse.ArgumentParser, argv: list[str]) -> list[str]:
+    """``--voxel-um -24,12,12`` -> ``--voxel-um=-24,12,12``, so that the option's own check reports the value.
+
+    argparse takes a token like ``-24,12,12`` for an option and says only
+    "expected one argument"; joined, the value reaches its parser.
+    """
+    takes_value = set()
+    for action in parser._actions:
+        for sub in getattr(action, "choices", None) or {}:
+            if isinstance(sub, str) and isinstance(action.choices[sub], argparse.ArgumentParser):
+                for a in action.choices[sub]._actions:
+                    if a.nargs is None and a.option_strings:
+                        takes_value.update(a.option_strings)
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in takes_value and i + 1 < len(argv) and _NEGATIVE.match(argv[i + 1]):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``tapjump`` command; returns the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(_join_negative_values(parser, argv))
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0
     import warnings
 
-    from tapjump.errors import TapjumpError
+    from tapjump.errors import TapjumpError, notes_to
 
     plain = warnings.formatwarning
 
@@ -74,9 +104,15 @@ def main(argv: list[str] | None = None) -> int:
 
     warnings.formatwarning = _format
     try:
-        rc = args.func(args)
+        with notes_to(lambda m: print(f"tapjump {args.command}: note: {m}", file=sys.stderr)):
+            rc = args.func(args)
     except TapjumpError as exc:
         print(f"tapjump {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:   # a path that cannot be read or written: the file, the problem and the fix
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        print(f"tapjump {args.command}: error: {where}{exc.strerror or exc}. Fix: check the path, that it is "
+              "the kind of file or folder the command expects, and its permissions", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"tapjump {args.command}: interrupted; finished work is kept.", file=sys.stderr)

@@ -7,13 +7,43 @@ always name the file, the problem and the fix.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import warnings
 
-__all__ = ["TapjumpError", "SequenceError", "ParameterError"]
+__all__ = ["TapjumpError", "SequenceError", "ParameterError", "ReadingNote", "note", "notes_to"]
+
+_NOTE_SINKS: list = []
 
 
 class TapjumpError(ValueError):
     """Base class of the errors tapjump raises for bad input."""
+
+
+class ReadingNote(UserWarning):
+    """How tapjump read data whose metadata left a choice open (e.g. a plain 3D TIFF read as Z, Y, X).
+
+    The console command prints each as one ``note:`` line; the notes are also
+    kept in the sequence's metadata and in ``run.json``.
+    """
+
+
+def note(message: str) -> None:
+    """Say how an open choice was made: to the console command's terminal, else as a :class:`ReadingNote`."""
+    if _NOTE_SINKS:
+        _NOTE_SINKS[-1](message)
+    else:
+        warnings.warn(message, ReadingNote, stacklevel=3)
+
+
+@contextlib.contextmanager
+def notes_to(sink):
+    """Send :func:`note` messages to ``sink(message)`` inside the block (the console command prints them)."""
+    _NOTE_SINKS.append(sink)
+    try:
+        yield
+    finally:
+        _NOTE_SINKS.pop()
 
 
 class ParameterError(TapjumpError):

@@ -65,12 +65,23 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True):
         os.replace(tmp, final)
 
 
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically (same directory temp file + rename)."""
+    """Write ``data`` to ``path`` atomically (same directory temp file + rename).
+
+    The file gets the permissions of any new file (``0666`` less the umask),
+    so colleagues who may read the folder may read it.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~_umask())   # mkstemp makes 0600; a written file gets the usual permissions
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

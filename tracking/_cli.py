@@ -20,7 +20,11 @@ def _track(args) -> int:
                             radius_um=0.5 * (args.diameter_um or seq.diameter_um or DIAMETER_UM), voxel_um=seq.voxel_um)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
                       warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um, **preset)
-    res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv)
+    res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv,
+                overwrite=args.overwrite)
+    for d in res.run.get("diagnoses", []):
+        kind = "warning" if ("no contrast" in d or "saturated" in d) else "note"
+        print(f"tapjump track: {kind}: {d}")
     if args.plot and len(res.positions):
         from .plots import overlay_slices
 
@@ -39,8 +43,9 @@ def _track(args) -> int:
 def _jumps(args) -> int:
     from .pipeline import rerun_jumps
 
-    j = rerun_jumps(args.dir, jump_ratio=args.ratio, jump_min_D=args.threshold, cage_min_change=args.cage)
-    print(f"{len(j)} jumps; wrote {args.dir}/jumps.parquet")
+    j = rerun_jumps(args.dir, args.out, jump_ratio=args.ratio, jump_min_D=args.threshold, cage_min_change=args.cage,
+                    overwrite=args.overwrite)
+    print(f"{len(j)} jumps; wrote {args.out}/jumps.parquet, jumps.csv, jumps.json ({args.dir} is unchanged)")
     return 0
 
 
@@ -74,7 +79,11 @@ def register(sub) -> None:
                        description="Find every bead in every tap (dark circles -> height from apparent radius -> "
                                    "3D refinement), link them across taps and catalogue the jumps.")
     p.add_argument("seq", help="the sequence: folder of per-tap TIFFs, .tif/.ome.tif, .zarr")
-    p.add_argument("--out", required=True, help="output folder (finished taps are kept: rerun to resume)")
+    p.add_argument("--out", required=True,
+                   help="output folder, new or empty (rerun with the same images and settings to resume; "
+                        "finished taps are kept)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier `tapjump track` output in --out made from other images or settings")
     add_sequence_options(p)
     p.add_argument("--workers", type=int, default=1, help="parallel dask worker processes (default 1)")
     p.add_argument("--scheduler", help="address of a running dask scheduler (e.g. tcp://host:8786)")
@@ -101,7 +110,10 @@ def register(sub) -> None:
     p.set_defaults(func=_track)
 
     j = sub.add_parser("jumps", help="re-run the jump stage of a tracked folder with other thresholds")
-    j.add_argument("dir", help="output folder of tapjump track")
+    j.add_argument("dir", help="output folder of tapjump track (only read)")
+    j.add_argument("--out", required=True, help="new folder for the re-run catalogue (jumps.parquet, jumps.csv, "
+                                                "jumps.json)")
+    j.add_argument("--overwrite", action="store_true", help="replace this command's earlier output in --out")
     j.add_argument("--threshold", type=float, help="absolute displacement floor in D (default: as tracked)")
     j.add_argument("--ratio", type=float, help="displacement over layer mean (default: as tracked)")
     j.add_argument("--cage", type=int, help="neighbours lost+gained that break a cage (default: as tracked)")

@@ -9,7 +9,6 @@ end on the small tables.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import time
@@ -22,6 +21,7 @@ import pandas as pd
 from tapjump.conventions import DIAMETER_UM, JUMP_COLUMNS, JUMP_D, POSITION_COLUMNS
 from tapjump.errors import ParameterError, SequenceError
 from tapjump.files import atomic_path, atomic_write_text
+from tapjump.outputs import fingerprint, make_manifest, prepare_folder
 
 from .config import TrackConfig
 from .detect import bin_factors, tap_blocks
@@ -54,28 +54,6 @@ def _version() -> str:
         return "0+unknown"
 
 
-def _file_hashes(path: Path, limit: int = 64 * 2**20) -> dict:
-    """SHA-256 of the input files (files above ``limit`` bytes: of their size, first and last MiB)."""
-    files = [path] if path.is_file() else sorted(p for p in path.rglob("*") if p.is_file())
-    out = {}
-    for f in files[:10000]:
-        h = hashlib.sha256()
-        size = f.stat().st_size
-        with open(f, "rb") as fh:
-            if size <= limit:
-                for block in iter(lambda: fh.read(2**20), b""):
-                    h.update(block)
-                kind = "sha256"
-            else:
-                h.update(str(size).encode())
-                h.update(fh.read(2**20))
-                fh.seek(-(2**20), os.SEEK_END)
-                h.update(fh.read(2**20))
-                kind = "sha256(size,head,tail)"
-        out[str(f.relative_to(path) if path.is_dir() else f.name)] = f"{kind}:{h.hexdigest()}"
-    return out
-
-
 def _check_geometry(seq, diameter_um):
     dz, dy, dx = seq.voxel_um
     px = diameter_um / max(dy, dx)
@@ -94,8 +72,73 @@ def _check_geometry(seq, diameter_um):
                              f"bead of {diameter_um:g} µm: check --diameter-um and --voxel-um")
 
 
+def diagnose_image(img: np.ndarray, where) -> str | None:
+    """What makes an image untrackable or doubtful, checked on its pixels; None where nothing is wrong.
+
+    Parameters
+    ----------
+    img : numpy.ndarray
+        One tap's stack or section.
+    where : str
+        The file or tap, for the messages.
+
+    Returns
+    -------
+    str or None
+        ``"no contrast: ..."`` (every voxel the same value) or ``"saturated: ..."``
+        (over 1 % of the voxels at the pixel type's maximum).
+
+    Raises
+    ------
+    SequenceError
+        The image holds NaN or infinite values (a tracker fed them gives no
+        answer worth having).
+    """
+    if img.dtype.kind == "f":
+        bad = int(np.count_nonzero(~np.isfinite(img)))
+        if bad:
+            raise SequenceError(where, f"{bad} voxels are NaN or infinite",
+                                "fix or mask the export (tapjump needs finite grey levels), or convert to integers")
+    lo, hi = img.min(), img.max()
+    if lo == hi:
+        return f"no contrast: every voxel is {lo}; no bead can be seen (check --channel and the exposure)"
+    if img.dtype.kind in "ui":
+        top = np.iinfo(img.dtype).max
+        if hi == top:
+            frac = float(np.count_nonzero(img == top)) / img.size
+            if frac > 0.01:
+                return (f"saturated: {100 * frac:.1f} % of the voxels are at the {img.dtype} maximum {top}; "
+                        "bead edges there are clipped (lower the gain or the laser power)")
+    return None
+
+
+def _diagnoses(seq, stats) -> list[str]:
+    """The run's diagnoses, one line each: the mode it switched to, and taps whose pixels are doubtful."""
+    out = []
+    if seq.is_section:
+        out.append("the images are 2D: tracked as single sections (each bead's height from its apparent radius; "
+                   "whether a bead lies above or below the section is decided per track, from the floor "
+                   "(--floor-um) and the lower-layer cue, and is a guess where neither is known)")
+    by_kind: dict = {}
+    for st in stats:
+        d = st.get("diagnosis")
+        if d:
+            by_kind.setdefault(d.split(":")[0], []).append((st["tap"], d))
+    for kind, items in by_kind.items():
+        taps = [t for t, _ in items]
+        shown = ", ".join(str(t) for t in taps[:8]) + (" ..." if len(taps) > 8 else "")
+        out.append(f"{len(taps)} of {len(stats)} taps ({shown}): {items[0][1]}")
+    return out
+
+
 def _part_path(parts: Path, tap: int) -> Path:
     return parts / f"tap_{tap:06d}.parquet"
+
+
+def _finished(parts: Path, tap: int) -> bool:
+    """A tap is finished when its record is written: the record (``.json``) goes after its beads (``.parquet``)."""
+    part = _part_path(parts, tap)
+    return part.with_suffix(".json").exists() and part.exists()
 
 
 def _scene_dict(scene: SceneInfo) -> dict:
@@ -118,8 +161,23 @@ def _blocks(n: int, k: int) -> list[list[int]]:
     return [list(range(a, b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
+def track_manifest(seq, config: TrackConfig, diameter_um: float) -> dict:
+    """The manifest of a ``track`` output: the sequence's identity and every setting that changes the result.
+
+    A rerun into the same folder resumes only when this is unchanged
+    (:mod:`tapjump.outputs`).
+    """
+    inputs = {"format": seq.meta.source, "n_taps": len(seq), "taps": [int(t) for t in seq.taps],
+              "shape": list(seq.shape), "dtype": str(seq.dtype), "voxel_um": list(seq.voxel_um),
+              "origin_um": list(seq.origin_um), "channel": seq.meta.channel, "z_direction": seq.meta.z_direction,
+              "files": fingerprint(seq.path)}
+    m = make_manifest("track", inputs, {"diameter_um": float(diameter_um), "config": config.to_dict()})
+    m["paths"] = {"input": str(Path(seq.path).resolve())}   # not compared: moved data resume by content
+    return m
+
+
 def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = True, scheduler: str | None = None,
-          csv: bool = False, **open_kwargs) -> TrackResult:
+          csv: bool = False, overwrite: bool = False, **open_kwargs) -> TrackResult:
     """Track a confocal tap sequence: positions of every bead at every tap and the jump catalogue.
 
     Parameters
@@ -139,12 +197,22 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         starts a local cluster of processes.
     csv : bool
         Also write CSV copies of the tables.
+    overwrite : bool
+        Replace an earlier ``track`` output in ``out`` made from other images
+        or settings.  Without it such a folder is refused, with the
+        differences; a folder of files tapjump did not write is always refused.
     **open_kwargs
         Passed to :func:`tapjump.acquisition.open_sequence` when ``seq`` is a path.
 
     Returns
     -------
     TrackResult
+
+    Raises
+    ------
+    OutputError
+        ``out`` is a file, the input, or a folder that is not this command's
+        output with the same inputs and settings.
     """
     import tempfile
 
@@ -162,13 +230,9 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         out_dir = Path(tmp_dir.name)
     else:
         out_dir = Path(out)
+        prepare_folder(out_dir, track_manifest(seq, config, diameter), overwrite=overwrite, inputs=[seq.path])
     parts = out_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    saved_cfg = out_dir / "parts" / "config.json"
-    if saved_cfg.exists() and json.loads(saved_cfg.read_text()) != config.to_dict():
-        raise ParameterError(f"{out_dir} holds finished taps tracked with other parameters "
-                             f"({saved_cfg}); use another --out or delete {parts} to start over")
-    atomic_write_text(saved_cfg, config.to_json())
     n = len(seq)
     t_start = time.perf_counter()
     blocks = _blocks(n, config.workers if scheduler is None else max(config.workers, 2))
@@ -176,7 +240,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n, unit="tap", desc="track", initial=sum(_part_path(parts, int(t)).exists() for t in seq.taps))
+        bar = tqdm(total=n, unit="tap", desc="track", initial=sum(_finished(parts, int(t)) for t in seq.taps))
     try:
         if len(blocks) == 1 and scheduler is None:
             stats = _run_serial(seq, blocks[0], parts, config, radius, bar)
@@ -201,9 +265,11 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     run = {
         "software": {"name": "tapjump", "version": _version()},
         "units": {"length": "um", "d_D": "bead diameters", "frame": "image index", "x,y,z": "voxels"},
-        "input": {"path": str(seq.path), "format": seq.meta.source, "n_taps": n, "shape": list(seq.shape),
+        "input": {"path": str(Path(seq.path).resolve()), "format": seq.meta.source, "n_taps": n, "shape": list(seq.shape),
                   "voxel_um": list(seq.voxel_um), "origin_um": list(seq.origin_um),
-                  "hashes": _file_hashes(Path(seq.path))},
+                  "hashes": fingerprint(seq.path), "reading": seq.meta.reading,
+                  "path_from_out": os.path.relpath(Path(seq.path).resolve(), out_dir.resolve())
+                  if out is not None else None},
         "diameter_um": diameter,
         "config": config.to_dict(),
         "scene": {"container": scene.get("container"),
@@ -216,6 +282,8 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
                                                                                         for s in warm])) if warm else 0.0,
                     "seconds": time.perf_counter() - t_start},
         "jump_threshold_D": JUMP_D,
+        "notes": list(seq.meta.notes),
+        "diagnoses": _diagnoses(seq, stats),
     }
     if out is not None:
         _write_outputs(out_dir, positions, jumps, run, csv)
@@ -226,7 +294,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
 
 def _run_serial(seq, indices, parts, config, radius, bar):
     """One block in this process, the bar moving per tap."""
-    done_before = {i for i in indices if _part_path(parts, int(seq.taps[i])).exists()}
+    done_before = {i for i in indices if _finished(parts, int(seq.taps[i]))}
     runner = _BlockRunner(seq, parts, config, radius)
     stats = []
     for i in indices:
@@ -252,7 +320,7 @@ class _BlockRunner:
         seq = self.seq
         tap = int(seq.taps[i])
         part = _part_path(self.parts, tap)
-        if part.exists():
+        if _finished(self.parts, tap):
             self.prev = pd.read_parquet(part).drop(columns=["tap"])
             info = json.loads(part.with_suffix(".json").read_text())
             if not self.scene_ready:
@@ -261,10 +329,11 @@ class _BlockRunner:
             return info
         t_read = time.perf_counter()
         img = seq[i]
+        diagnosis = diagnose_image(img, f"{seq.path} (tap {tap})")
         t0 = time.perf_counter()   # a tap's seconds count from the image in memory (reading is timed apart)
         read_s = t0 - t_read
         if seq.is_section:
-            return self._section(i, tap, img, part, t0, read_s)
+            return self._section(i, tap, img, part, t0, read_s, diagnosis)
         shift = np.zeros(3)
         use_prev = self.prev
         lv = norm = spec = means = None
@@ -288,7 +357,7 @@ class _BlockRunner:
             # container the tap found)
             self.scene, self.scene_ready = res.scene, True
             spec = phase_spectrum(self._coarse(img)[1])
-        info = self._save(part, tap, res, shift, t0, read_s)
+        info = self._save(part, tap, res, shift, t0, read_s, diagnosis)
         self.prev, self.prev_spec, self.prev_index = res.beads, spec, i
         return info
 
@@ -307,7 +376,7 @@ class _BlockRunner:
         c = self.scene.container if self.scene is not None else None
         return tap_blocks(img, self.geometry, inside=self.geometry.replace(container=c).inside(img.shape[1:]))
 
-    def _save(self, part, tap, res, shift, t0, read_s=0.0):
+    def _save(self, part, tap, res, shift, t0, read_s=0.0, diagnosis=None):
         """Write one finished tap (beads and its record) atomically; returns the record."""
         self.scene, self.scene_ready = res.scene, True
         beads = res.beads.copy()
@@ -316,17 +385,16 @@ class _BlockRunner:
                 "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
                 "shift_z_um": float(shift[0]), "shift_y_um": float(shift[1]), "shift_x_um": float(shift[2]),
                 "seconds": time.perf_counter() - t0, "read_seconds": read_s, "stage_seconds": res.timings,
-                "scene": _scene_dict(res.scene)}
+                "scene": _scene_dict(res.scene), "diagnosis": diagnosis}
         with atomic_path(part) as tmp:
             beads.to_parquet(tmp, index=False)
         atomic_write_text(part.with_suffix(".json"), json.dumps(info))
         return info
 
 
-    def _section(self, i, tap, img, part, t0, read_s=0.0):
-
+    def _section(self, i, tap, img, part, t0, read_s=0.0, diagnosis=None):
         res = locate_section(img, self.geometry, config=self.config, scene=self.scene if self.scene_ready else None)
-        info = self._save(part, tap, res, np.zeros(3), t0, read_s)
+        info = self._save(part, tap, res, np.zeros(3), t0, read_s, diagnosis)
         self.prev, self.prev_spec, self.prev_index = res.beads, None, i
         return info
 
@@ -348,7 +416,7 @@ def _run_dask(seq, blocks, parts, config, radius, bar, scheduler):
         client = Client(cluster)
     try:
         futures = [client.submit(_block_task, seq, b, str(parts), config, radius, pure=False) for b in blocks]
-        counted = {int(seq.taps[i]) for b in blocks for i in b if _part_path(parts, int(seq.taps[i])).exists()}
+        counted = {int(seq.taps[i]) for b in blocks for i in b if _finished(parts, int(seq.taps[i]))}
         stats = []
         pending = set(futures)
         while pending:
@@ -357,7 +425,7 @@ def _run_dask(seq, blocks, parts, config, radius, bar, scheduler):
                 stats += f.result()
             pending -= done
             if bar is not None:
-                now = {int(t) for t in seq.taps if _part_path(parts, int(t)).exists()}
+                now = {int(t) for t in seq.taps if _finished(parts, int(t))}
                 bar.update(len(now - counted))
                 counted |= now
             if pending:
@@ -417,9 +485,34 @@ def _write_outputs(out_dir: Path, positions, jumps, run, csv):
     atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2, default=float) + "\n")
 
 
-def rerun_jumps(out_dir, *, jump_ratio=None, jump_min_D=None, cage_min_change=None, csv=False) -> pd.DataFrame:
-    """Re-run the jump stage on a tracked folder with new thresholds; rewrites jumps.* and run.json."""
-    out_dir = Path(out_dir)
+def rerun_jumps(out_dir, new_out, *, jump_ratio=None, jump_min_D=None, cage_min_change=None, csv=False,
+                overwrite: bool = False) -> pd.DataFrame:
+    """Re-run the jump stage of a tracked folder with other thresholds, into a new folder.
+
+    The tracked folder is only read.  ``new_out`` receives ``jumps.parquet``,
+    ``jumps.csv`` and ``jumps.json`` (the thresholds used, the summary and the
+    tracked folder it came from) beside its ``tapjump.json`` manifest.
+
+    Parameters
+    ----------
+    out_dir : path-like
+        Output folder of :func:`track`.
+    new_out : path-like
+        Where the new catalogue goes: a new folder (or this command's earlier
+        output with the same settings).
+    jump_ratio, jump_min_D, cage_min_change : optional
+        Thresholds (:class:`TrackConfig` fields; jump_min_D in D); None keeps the tracked value.
+    overwrite : bool
+        Replace this command's earlier output made with other settings.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The new catalogue.
+    """
+    from tapjump.outputs import prepare_folder
+
+    out_dir, new_out = Path(out_dir), Path(new_out)
     pos_path, run_path = out_dir / "positions.parquet", out_dir / "run.json"
     if not pos_path.exists() or not run_path.exists():
         raise SequenceError(out_dir, "no positions.parquet/run.json here", "run tapjump track SEQ --out DIR first")
@@ -427,15 +520,19 @@ def rerun_jumps(out_dir, *, jump_ratio=None, jump_min_D=None, cage_min_change=No
     cfg = TrackConfig.from_dict(run["config"])
     cfg = cfg.replace(**{k: v for k, v in dict(jump_ratio=jump_ratio, jump_min_D=jump_min_D,
                                                 cage_min_change=cage_min_change).items() if v is not None})
+    settings = {k: getattr(cfg, k) for k in ("jump_ratio", "jump_min_D", "layer_D", "cage_min_change")}
+    manifest = make_manifest("jumps", {"tracked": fingerprint(pos_path), "run": fingerprint(run_path)}, settings)
+    manifest["paths"] = {"tracked": str(out_dir.resolve())}
+    prepare_folder(new_out, manifest, overwrite=overwrite, inputs=[out_dir])
     positions = pd.read_parquet(pos_path)
     jumps, reason = catalogue_jumps(positions, diameter_um=run["diameter_um"], jump_ratio=cfg.jump_ratio,
-                               jump_min_D=cfg.jump_min_D, layer_D=cfg.layer_D, cage_min_change=cfg.cage_min_change)
-    run["config"] = cfg.to_dict()
-    run["summary"]["n_jumps"] = int(len(jumps))
-    run["summary"]["empty_catalogue_reason"] = reason
-    with atomic_path(out_dir / "jumps.parquet") as tmp:
+                                    jump_min_D=cfg.jump_min_D, layer_D=cfg.layer_D,
+                                    cage_min_change=cfg.cage_min_change)
+    with atomic_path(new_out / "jumps.parquet") as tmp:
         jumps.to_parquet(tmp, index=False)
-    with atomic_path(out_dir / "jumps.csv") as tmp:
+    with atomic_path(new_out / "jumps.csv") as tmp:
         jumps.to_csv(tmp, index=False)
-    atomic_write_text(run_path, json.dumps(run, indent=2, default=float) + "\n")
+    side = {"tracked": str(out_dir.resolve()), "diameter_um": run["diameter_um"], "thresholds": settings,
+            "n_jumps": int(len(jumps)), "empty_catalogue_reason": reason}
+    atomic_write_text(new_out / "jumps.json", json.dumps(side, indent=2, default=float) + "\n")
     return jumps

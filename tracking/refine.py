@@ -14,6 +14,7 @@ Gauss-Newton covariance, ``s^2 (J^T J)^-1`` with ``s^2`` the residual variance.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -285,10 +286,17 @@ def _fit_noise(lv, rs, factor):
             xs.append(float(np.median(lv[sel])))
             ys.append(float((1.4826 * mad) ** 2 / factor))
             ns.append(float(sel.sum()))
-    if len(xs) < 2:
-        return max(ys[0] if ys else 1.0, 1e-12), 0.0
+    if len(xs) < 2 or max(xs) - min(xs) <= 1e-9 * max(1.0, abs(max(xs))) or max(ys) <= 0:
+        # one level (a blank or clipped image) or no measurable noise: no slope to fit
+        return max(float(np.median(ys)) if ys else 1.0, 1e-12), 0.0
     # each bin's variance estimate has a standard error ~ itself / sqrt(its voxels)
-    v1, v0 = np.polyfit(xs, ys, 1, w=np.sqrt(ns) / np.maximum(np.array(ys), 1e-12))
+    w = np.sqrt(ns) / np.maximum(np.array(ys), 1e-6 * max(ys))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", np.exceptions.RankWarning)
+        try:
+            v1, v0 = np.polyfit(xs, ys, 1, w=w)
+        except np.exceptions.RankWarning:
+            v1, v0 = 0.0, float(np.median(ys))
     if v1 < 0:
         v1, v0 = 0.0, float(np.median(ys))
     span = max(xs) - min(xs)

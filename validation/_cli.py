@@ -14,6 +14,7 @@ BENCHMARKS = {
     "render": "tapjump.validation.bench.render",
     "track": "tapjump.validation.bench.track",
     "stress": "tapjump.validation.bench.stress",
+    "fuzz": "tapjump.validation.bench.fuzz",
 }
 
 
@@ -52,7 +53,7 @@ def _validate(args) -> int:
                                 voxel_um=seq.voxel_um)
     cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
                       **preset)
-    res = validate(args.seq, args.out, config=cfg, progress=not args.quiet)
+    res = validate(args.seq, args.out, config=cfg, progress=not args.quiet, overwrite=args.overwrite)
     print(markdown_table(res.summary()))
     print(f"tracked in {res.seconds:.1f} s; wrote {res.out}/score.csv, score.md, matches.parquet, validation.png")
     return 0
@@ -87,6 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "jumps against its ground truth; prints and saves the table.")
     v.add_argument("seq", help="rendered sequence folder (with truth.parquet and render.json)")
     v.add_argument("--out", help="output folder (default SEQ-validate beside it)")
+    v.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier output in --out tracked from other images or settings")
     v.add_argument("--psf-um", type=_pair, metavar="SZ,SXY", help="PSF widths in um (default: fitted)")
     v.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")
     v.add_argument("--stride", type=int, default=1, metavar="S",

@@ -115,9 +115,11 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
     from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
 
 
+    from tapjump.outputs import claim_workspace
+
     config = config or DemoConfig()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    claim_workspace(out, "demo", config.to_dict())
     atomic_write_text(out / "demo.json", json.dumps(config.to_dict(), indent=2))
     seconds = {}
 
@@ -148,11 +150,11 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
     seq_dir = out / "seq"
     _say(quiet, f"[2/3] rendering taps {taps[0]}-{taps[-1]} ({params.name} preset, a "
                 f"{config.container_diameter_um / params.diameter_um:.0f} D container over a jump) ...")
-    render_sequence(source, seq_dir, params=params, window=window, taps=taps)
+    render_sequence(source, seq_dir, params=params, window=window, taps=taps, overwrite=True)   # the demo's own
     seconds["render"] = time.perf_counter() - t0
 
     _say(quiet, "[3/3] tracking and scoring against the truth ...")
-    res = validate(seq_dir, out / "track", progress=progress and not quiet)
+    res = validate(seq_dir, out / "track", progress=progress and not quiet, overwrite=True)
     seconds["track"] = res.seconds
     seconds["score"] = time.perf_counter() - t0 - seconds["render"] - res.seconds
     return res, seconds

@@ -119,7 +119,8 @@ def _read_truth(seqdir: Path):
     return truth, params
 
 
-def validate(seqdir, out=None, *, config=None, progress: bool = True) -> ValidationResult:
+def validate(seqdir, out=None, *, config=None, progress: bool = True,
+             overwrite: bool = False) -> ValidationResult:
     """Track a rendered sequence and score it against ``truth.parquet``.
 
     Parameters
@@ -133,6 +134,9 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
         the same command is run again.
     config : tapjump.tracking.TrackConfig, optional
         Tracker settings (default: all defaults, PSF fitted on the first tap).
+    overwrite : bool
+        Replace an earlier output in ``out`` tracked from other images or
+        settings (see :func:`tapjump.tracking.track`).
     progress : bool
         Progress bar over taps.
 
@@ -154,7 +158,7 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True) -> Validat
     config = config or TrackConfig()
     seq = open_sequence(seqdir)
     t0 = time.perf_counter()
-    res = track(seq, out, config=config, progress=progress)
+    res = track(seq, out, config=config, progress=progress, overwrite=overwrite)
     seconds = time.perf_counter() - t0
     sc = score(res.positions, truth, diameter_um=seq.diameter_um or DIAMETER_UM, voxel_um=seq.voxel_um,
                origin_um=seq.origin_um, jumps=res.jumps, render_params=params)

@@ -39,7 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compression", default="none", choices=("zlib", "none"),
                    help="TIFF compression (default none: noisy 16-bit stacks shrink little and zlib costs "
                         "several seconds per 32 M-voxel tap)")
-    p.add_argument("--no-overwrite", action="store_true", help="refuse to replace an existing output")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an earlier `tapjump render` output in --out made from other inputs or parameters")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
 
 
 def _overrides(args) -> dict:
@@ -84,26 +86,34 @@ def run(args) -> int:
         window = Window(tuple(args.x_um or base.x_um), tuple(args.y_um or base.y_um), tuple(args.z_um or base.z_um))
     t0 = time.perf_counter()
 
-    import sys
-
-    tty = sys.stdout.isatty()
+    bar = None
 
     def progress(i, n):
-        if tty:
-            print(f"\rtapjump render: image {i}/{n}", end="", flush=True)
+        nonlocal bar
+        if args.quiet:
+            return
+        if bar is None:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=n, unit="image", desc="render")
+        bar.update(1)
 
     if args.min_taps is not None and args.around_jumps is None:
         raise ParameterError("--min-taps widens an --around-jumps range; give --around-jumps K too "
                              "(or an explicit --taps range)")
-    out = render_sequence(source, args.out, params=params, window=window, taps=taps,
-                          around_jumps=args.around_jumps, min_taps=args.min_taps, format=args.format,
-                          compression=None if args.compression == "none" else args.compression,
-                          overwrite=not args.no_overwrite, progress=progress)
+    try:
+        out = render_sequence(source, args.out, params=params, window=window, taps=taps,
+                              around_jumps=args.around_jumps, min_taps=args.min_taps, format=args.format,
+                              compression=None if args.compression == "none" else args.compression,
+                              overwrite=args.overwrite, progress=progress)
+    finally:
+        if bar is not None:
+            bar.close()
     import pandas as pd
 
     truth = pd.read_parquet(out / "truth.parquet")
     n_img = truth["tap"].nunique()
-    print(f"{chr(13) if tty else ''}tapjump render: wrote {out} ({params.name}, {len(truth)} truth rows over {n_img} taps, "
+    print(f"tapjump render: wrote {out} ({params.name}, {len(truth)} truth rows over {n_img} taps, "
           f"{int(truth['jumped'].sum())} jumps) in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 from pathlib import Path
@@ -75,7 +76,7 @@ def parse_taps(spec: str, available) -> list[int]:
 
 def render_sequence(source, out, *, params: RenderParams, window: Window | None = None, taps=None,
                     around_jumps: int | None = None, min_taps: int | None = None, format: str = "tiff-folder",
-                    compression: str | None = None, overwrite: bool = True, progress=None) -> Path:
+                    compression: str | None = None, overwrite: bool = False, progress=None) -> Path:
     """Render a tap sequence and its ground truth into one directory, atomically.
 
     Parameters
@@ -98,9 +99,14 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     min_taps : int, optional
         With ``around_jumps``: image at least this many taps around the
         chosen jumps (see :func:`choose_around_jumps`).
-    format, compression, overwrite
+    format, compression
         Passed to :func:`tapjump.acquisition.writers.write_sequence` (``compression``
         defaults to None: uncompressed TIFFs, memory-mappable and fast).
+    overwrite : bool
+        Replace this command's earlier output in ``out`` made from other
+        inputs or parameters.  ``out`` must otherwise be new, empty, or this
+        command's output with the same manifest (``tapjump.json``, see
+        :mod:`tapjump.outputs`); anything else is refused.
     progress : callable, optional
         Called with (i, n) after each image.
 
@@ -176,9 +182,10 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
 
     def images() -> Iterator[np.ndarray]:
         for n, (t, (ids, copy, c, r)) in enumerate(zip(taps, placed)):
-            yield render_image(c, r, params, window, image_index=n, tap=t, check=False)
-            if progress is not None:
+            img = render_image(c, r, params, window, image_index=n, tap=t, check=False)
+            if progress is not None:   # rendered (a writer need not ask for more after the last image)
                 progress(n + 1, len(taps))
+            yield img
 
     container = None
     if params.container_diameter_um is not None:
@@ -191,10 +198,23 @@ def render_sequence(source, out, *, params: RenderParams, window: Window | None 
     if jumps_info:
         provenance["around_jumps"] = jumps_info
     out = Path(out)
-    with atomic_path(out, overwrite=overwrite) as tmp:
+    from tapjump.outputs import claim_output, fingerprint, make_manifest, write_manifest
+
+    src_path = Path(source_label) if isinstance(source_label, str) and Path(source_label).exists() else None
+    content = hashlib.sha256()
+    for ids, copy, c, r in placed:   # what is imaged: the exact identity of the positions, whatever the source
+        for a in (ids, copy, c, r):
+            content.update(np.ascontiguousarray(a).tobytes())
+    manifest = make_manifest("render", {"source": source_label, "files": fingerprint(src_path) if src_path else None,
+                                        "beads_sha256": content.hexdigest()},
+                             {"params": params.to_dict(), "window": window.to_dict(), "taps": taps,
+                              "format": format, "compression": compression})
+    claim_output(out, manifest, overwrite=overwrite, inputs=[src_path] if src_path else [])
+    with atomic_path(out, overwrite=True) as tmp:   # claim_output has checked that out may be replaced
         write_sequence(tmp, images(), taps=taps, voxel_um=voxel, origin_um=origin_out,
                        diameter_um=params.diameter_um, container=container, provenance=provenance,
                        format=format, overwrite=True, compression=compression, z_floor_um=params.floor_z_um)
         truth.to_parquet(tmp / "truth.parquet", index=False)
         params.save(tmp / "render.json")
+        write_manifest(tmp, manifest)
     return out

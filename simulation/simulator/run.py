@@ -250,7 +250,10 @@ def simulate(cfg: SimConfig | None, out, *, resume: bool = False, progress: bool
         if (out / "run.json").exists():
             raise ParameterError(f"out = {out}: already holds a run; use --resume {out} to continue "
                                  "it or choose another --out")
-        out.mkdir(parents=True, exist_ok=True)
+        from tapjump.outputs import make_manifest, prepare_folder
+
+        # a new run goes only into a new or empty folder (or one a cut-short start of the same run left)
+        prepare_folder(out, make_manifest("simulate", {}, {"config": cfg.to_dict()}))
         state, info = initial_packing(cfg)
         w = _Writer(out, cfg)
         w.create_store(cfg.n)

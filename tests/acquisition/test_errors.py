@@ -196,9 +196,26 @@ def test_zarr_corrupted_chunk(tmp_path):
     chunks = sorted(p for p in (out / "0").rglob("*") if p.is_file() and p.name != "zarr.json")
     chunks[1].write_bytes(b"\x00garbage" * 4)
     seq = aq.open_sequence(out)
-    with pytest.raises(aq.SequenceError, match="cannot decode tap image 1") as e:
+    with pytest.raises(aq.SequenceError, match="tap image 1: chunk 0/c/1/0/0/0 is cut or damaged") as e:
         seq[1]
     assert_names(e, out)
+
+
+def test_zarr_cut_chunk_is_refused_not_decoded_into_garbage(tmp_path):
+    """Blosc decodes a cut chunk without an error; the header's compressed size gives it away."""
+    out = tmp_path / "s.zarr"
+    imgs = [_stack(seed=k) for k in range(2)]
+    aq.write_sequence(out, imgs, taps=[0, 1], voxel_um=(1, 1, 1), format="zarr")
+    chunk = sorted(p for p in (out / "0").rglob("*") if p.is_file() and p.name != "zarr.json")[0]
+    raw = chunk.read_bytes()
+    seq = aq.open_sequence(out)
+    np.testing.assert_array_equal(seq[0], imgs[0])
+    for cut in (13, 16, len(raw) // 2, len(raw) - 1):
+        chunk.write_bytes(raw[:cut])
+        with pytest.raises(aq.SequenceError, match=r"tap image 0: chunk .* is cut or damaged \(\d+ bytes where"):
+            aq.open_sequence(out)[0]
+    chunk.write_bytes(raw)
+    np.testing.assert_array_equal(aq.open_sequence(out)[0], imgs[0])
 
 
 def test_bad_sidecar(tmp_path):

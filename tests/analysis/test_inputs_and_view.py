@@ -197,7 +197,7 @@ def test_gamma_from_the_sequence_metadata_drives_the_rate_and_voronoi_can_skip_t
     r = analyze(trk, tmp_path / "m", config=AnalysisConfig(bootstrap=0), progress=False)
     assert any("are not there" in n and "--seq" in n for n in r.notes)
     (trk / "run.json").write_text(json.dumps({"diameter_um": D, "input": {"path": "../seq"}}))   # relative
-    assert load_experiment(trk).sequence_path == trk / "../seq"
+    assert load_experiment(trk).sequence_path == seq        # an older run.json: relative to the tracked folder
     res = analyze(trk, config=AnalysisConfig(bootstrap=0, voronoi_every=2, gamma_bins=2), progress=False,
                   gallery=False)
     note = res.summary["jump_gamma_note"]

@@ -9,6 +9,7 @@ import pytest
 
 import tapjump.acquisition as aq
 from tapjump.errors import ParameterError
+from tapjump.outputs import OutputError
 from tapjump.tracking import TrackConfig, rerun_jumps, track
 from tapjump.tracking.refine import model_image
 from tapjump.tracking.geometry import Geometry
@@ -119,7 +120,7 @@ def test_track_resumes_finished_taps(tmp_path, fast):
     assert [p.stat().st_mtime_ns for p in parts[:-1]] == stamps[:-1]   # finished taps were not redone
     np.testing.assert_allclose(again.positions[["x_um", "y_um", "z_um"]], first.positions[["x_um", "y_um", "z_um"]],
                                atol=1e-9)
-    with pytest.raises(ParameterError, match="tracked with other parameters"):
+    with pytest.raises(OutputError, match=r"other inputs or settings \(settings.config.jump_ratio: 10.0 -> 5.0\)"):
         track(seq, tmp_path / "out", config=cfg.replace(jump_ratio=5.0), progress=False)
 
 
@@ -128,8 +129,9 @@ def test_one_tap_gives_an_empty_catalogue_with_its_reason(tmp_path):
     res = track(seq, tmp_path / "out", config=TrackConfig(psf_sigma_um=PSF), progress=False)
     assert len(res.jumps) == 0 and "only one tap" in res.run["summary"]["empty_catalogue_reason"]
     assert len(res.positions) == 8
-    res2 = rerun_jumps(tmp_path / "out", jump_min_D=0.2)
+    res2 = rerun_jumps(tmp_path / "out", tmp_path / "rerun", jump_min_D=0.2)
     assert len(res2) == 0
+    assert json.loads((tmp_path / "rerun" / "jumps.json").read_text())["thresholds"]["jump_min_D"] == 0.2
 
 
 def test_bad_diameter_is_refused_before_work(tmp_path):

@@ -186,7 +186,9 @@ def paper(cfg: PaperConfig, out, *, workers: int | None = None, progress: bool =
     """
     cfg.validate()
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    from tapjump.outputs import claim_workspace
+
+    claim_workspace(out, "paper", cfg.to_dict())
     atomic_write_text(out / "paper.json", json.dumps(cfg.to_dict(), indent=2))
     t0 = time.perf_counter()
     if simulate:

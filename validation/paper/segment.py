@@ -135,25 +135,21 @@ def render_and_track(cfg, out, run_path, *, progress: bool = True) -> dict:
                 bar.update(1)
 
         try:
-            render_sequence(run_path, images, params=params, window=window, taps=taps, progress=_prog)
+            render_sequence(run_path, images, params=params, window=window, taps=taps, progress=_prog,
+                            overwrite=True)   # the report's own cache
         finally:
             if bar is not None:
                 bar.close()
         atomic_write_text(done_key, json.dumps(key, indent=2))
-        if (seg / "track").exists():  # new images: old tracked taps no longer apply
-            import shutil
-            shutil.rmtree(seg / "track")
     t_render = time.perf_counter() - t0
     t0 = time.perf_counter()
     # the renderer's PSF is given to the tracker (a calibrated microscope): estimating it on the first
     # stack costs minutes and is not what this report is about
     tcfg = TrackConfig(diameter_um=params.diameter_um, psf_sigma_um=(params.psf_sigma_z_um, params.psf_sigma_xy_um),
                        workers=1)
-    saved = seg / "track" / "parts" / "config.json"
-    if saved.exists() and json.loads(saved.read_text()) != json.loads(tcfg.to_json()):
-        import shutil  # tracked with another tracker configuration (or version): this cache is ours, redo it
-        shutil.rmtree(seg / "track")
-    res = track(images, seg / "track", config=tcfg, progress=progress)
+    # new images or another tracker configuration (or version): the manifest differs and this cache, the
+    # report's own, is tracked again
+    res = track(images, seg / "track", config=tcfg, progress=progress, overwrite=True)
     t_track = time.perf_counter() - t0
     truth = pd.read_parquet(images / "truth.parquet")
     seq_voxel = res.run["input"]["voxel_um"]

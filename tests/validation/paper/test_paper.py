@@ -102,7 +102,7 @@ def test_quick_writes_every_output(quick):
     out = quick
     # the segment's tracker is given the renderer's PSF (estimating it would take minutes)
     render = json.loads((out / "segment" / "images" / "render.json").read_text())
-    tracker = json.loads((out / "segment" / "track" / "parts" / "config.json").read_text())
+    tracker = json.loads((out / "segment" / "track" / "tapjump.json").read_text())["settings"]["config"]
     assert tracker["psf_sigma_um"] == [render["psf_sigma_z_um"], render["psf_sigma_xy_um"]]
     for name in ("report.md", "paper.json", "results.json", "phi_table.csv"):
         assert (out / name).is_file()
@@ -247,14 +247,16 @@ def test_segment_retracked_after_a_tracker_change(quick, tmp_path):
     out = quick
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
-    saved = copy / "segment" / "track" / "parts" / "config.json"
-    cfg = json.loads(saved.read_text())
+    saved = copy / "segment" / "track" / "tapjump.json"
+    manifest = json.loads(saved.read_text())
+    cfg = manifest["settings"]["config"]
     cfg["search_range_D"] = cfg["search_range_D"] + 0.01  # as if the tracker's defaults had changed
-    saved.write_text(json.dumps(cfg))
+    saved.write_text(json.dumps(manifest))
     images = sorted((copy / "segment" / "images").glob("*.tif"))
     before = [(p.name, p.stat().st_ino, p.stat().st_mtime_ns) for p in images]
     info = render_and_track(PaperConfig.quick_config(), copy, run_dir(copy, "jumps", 0), progress=False)
-    assert json.loads(saved.read_text())["search_range_D"] == pytest.approx(cfg["search_range_D"] - 0.01)
+    assert json.loads(saved.read_text())["settings"]["config"]["search_range_D"] == \
+        pytest.approx(cfg["search_range_D"] - 0.01)
     assert info["score"]["recall"] > 0.8                    # the taps were tracked again ...
     after = [(p.name, p.stat().st_ino, p.stat().st_mtime_ns)
              for p in sorted((copy / "segment" / "images").glob("*.tif"))]
