@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import logging
 import math
 import re
+import struct
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,9 +121,56 @@ def _check_page_header(page, counts, path) -> None:
                             f"bytes where its size needs {int(key.nbytes)}", "re-copy or re-export the file")
 
 
+def _check_unreferenced_tail(tif, path, size: int, n_pages: int) -> None:
+    """A file without a description of its shape must end with its last plane.
+
+    Without ImageJ, OME or tifffile metadata nothing records how many planes
+    a file holds; a flipped byte in a next-page offset ends the page chain
+    early and the stack reads silently shorter.  The planes left out are then
+    bytes after the last referenced structure.
+    """
+    if tif.is_imagej or tif.is_ome or tif.is_shaped or n_pages == 0:
+        return
+    end, plane = 0, 0
+    for k in range(n_pages):
+        page = tif.pages[k]
+        offs, counts = page.dataoffsets, page.databytecounts
+        if len(counts):
+            end = max(end, max(int(o) + int(c) for o, c in zip(offs, counts)))
+            plane = max(plane, int(sum(counts)))
+        tags = getattr(page, "tags", None)
+        if tags is not None:
+            end = max(end, int(page.offset) + 2 + 12 * len(tags) + 4)
+            end = max([end] + [int(t.valueoffset) + int(t.valuebytecount) for t in tags.values()
+                               if int(t.valuebytecount) > 4])
+    if plane and size - end >= plane:
+        raise SequenceError(path, f"the file holds {size - end} bytes after its last image plane (of {plane} "
+                            f"bytes): its chain of {n_pages} planes is probably cut by damage",
+                            "re-copy or re-export the file")
+
+
 def _check_complete(tif, series, path) -> None:
     size = tif.filehandle.size
     n_pages = len(tif.pages)  # walks the whole IFD chain: a cut chain logs an error (caught by tiff_guard)
+    _check_unreferenced_tail(tif, path, size, n_pages)
+    plain = not (tif.is_imagej or tif.is_ome or tif.is_shaped)
+    if plain and len(tif.series) > 1:
+        shapes = [tuple(x.shape) for x in tif.series]
+        raise SequenceError(path, f"the file holds {len(shapes)} image series of different shapes or types "
+                            f"({', '.join(map(str, shapes[:3]))}): damaged, or not one stack",
+                            "re-copy the file, or export one stack (all planes alike) per file")
+    offsets = [int(p.offset) for p in series.pages if p is not None]
+    if len(set(offsets)) != len(offsets):
+        raise SequenceError(path, "the file is damaged: its metadata map two image planes to the same page",
+                            "re-copy or re-export the file")
+    if len(tif.series) == 1 and series.pages and series.pages[0] is not None:
+        # the metadata (ImageJ "images=", tifffile's shape) must account for every plane the file holds
+        first = series.pages[0]
+        per_page = int(np.prod(first.shape)) if first.shape else 0
+        planes = int(np.prod(series.shape)) // per_page if per_page else n_pages
+        if planes != n_pages:
+            raise SequenceError(path, f"the file is damaged: its metadata describe {planes} image planes, the file "
+                                f"holds {n_pages}", "re-copy or re-export the file")
     ij = tif.imagej_metadata if tif.is_imagej else None
     if ij and int(ij.get("images", n_pages)) != n_pages:
         raise SequenceError(path, f"the file is truncated: ImageJ metadata announce {ij['images']} image planes "
@@ -164,6 +213,31 @@ def _check_complete(tif, series, path) -> None:
     if any(b[0] < a[1] for a, b in zip(spans[:-1], spans[1:])):
         raise SequenceError(path, "the file is damaged: the data of two image planes overlap (a wrong strip offset)",
                             "re-copy or re-export the file")
+    # nor may a plane's data overlap any page's header (a strip offset moved by a flipped bit reads a plane
+    # shifted into the next page's header)
+    heads = []
+    fmt, fh = tif.tiff, tif.filehandle
+    for k in range(n_pages):
+        page = tif.pages[k]
+        tags = getattr(page, "tags", None)
+        if tags is None:   # a TiffFrame keeps no tags: its header's size from its own tag count
+            fh.seek(int(page.offset))
+            raw = fh.read(fmt.tagnosize)
+            if len(raw) == fmt.tagnosize:
+                n = struct.unpack(fmt.tagnoformat, raw)[0]
+                heads.append((int(page.offset), int(page.offset) + fmt.tagnosize + fmt.tagsize * n + fmt.offsetsize))
+        else:
+            heads.append((int(page.offset), int(page.offset) + fmt.tagnosize + fmt.tagsize * len(tags)
+                          + fmt.offsetsize))
+            heads += [(int(t.valueoffset), int(t.valueoffset) + int(t.valuebytecount)) for t in tags.values()
+                      if int(t.valuebytecount) > 4 and t.code not in (273, 279, 324, 325)]   # not the data offsets
+    heads = sorted(set(heads))
+    starts = [h[0] for h in heads]
+    for a, b in spans:
+        j = bisect.bisect_left(starts, b)   # headers starting before the span's end
+        if j and heads[j - 1][1] > a:
+            raise SequenceError(path, "the file is damaged: an image plane's data overlap a page header (a wrong "
+                                "strip offset)", "re-copy or re-export the file")
     if end > size:
         raise SequenceError(path, f"the file is truncated: image data need {end} bytes but the file has {size}",
                             "re-copy or re-export the file; a truncated transfer is the usual cause")
@@ -182,6 +256,13 @@ def _ome_voxel(tif, path):
             break
     if pixels is None:
         return (math.nan, math.nan, math.nan)
+    # the pixel type is recorded twice, in the XML and in the page header: a damaged header shows
+    ome_type = {"float": "float32", "double": "float64"}.get(pixels.get("Type", ""), pixels.get("Type"))
+    page_type = np.dtype(tif.series[0].dtype).name
+    if ome_type and ome_type in ("int8", "uint8", "int16", "uint16", "int32", "uint32", "float32", "float64") \
+            and ome_type != page_type:
+        raise SequenceError(path, f"the file is damaged: its OME metadata say {ome_type} pixels, its image header "
+                            f"{page_type}", "re-copy or re-export the file")
     out = []
     for ax in ("Z", "Y", "X"):
         v = pixels.get(f"PhysicalSize{ax}")

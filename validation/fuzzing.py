@@ -587,7 +587,8 @@ def _cli_argv(draw, pool: _CliPool, work: Path) -> tuple[list[str], Path | None]
              "validate": "seq", "view": "tracked", "simulate": "seq"}
     src = inputs[sound[command] if sane else draw(st.sampled_from(sorted(inputs)))]
     outs = {"new": work / "out", "nested": work / "a" / "b", "afile": pool.afile, "foreign": pool.foreign,
-            "seq": pool.seq, "tracked": pool.tracked, "input": src, "above": pool.root}
+            "seq": pool.seq, "tracked": pool.tracked, "input": src, "above": pool.root,
+            "under_file": pool.afile / "out"}
     out_key = "new" if sane else draw(st.sampled_from(sorted(outs)))
     out = outs[out_key]
 
@@ -653,12 +654,16 @@ class _ResumePool:
 
     def __init__(self, root: Path):
         from tapjump.tracking import TrackConfig, track
+        from tapjump.tracking.config import preset_changes
 
         self.root = root
         self.seq = _plain_taps(root / "seq", seeds=range(10, 13))
-        self.config = TrackConfig(diameter_um=600.0, psf_sigma_um=(48.0, 24.0))
-        ref = track(self.open(), root / "reference", config=self.config, progress=False)
-        self.positions, self.jumps = ref.positions, ref.jumps
+        base = TrackConfig(diameter_um=600.0, psf_sigma_um=(48.0, 24.0))
+        self.configs = {"default": base, "fast": base.replace(**preset_changes(fast=True, radius_um=300.0, voxel_um=VOXEL)), "cold": base.replace(warm_start=False)}
+        self.reference = {}
+        for name, cfg in self.configs.items():
+            ref = track(self.open(), root / f"reference-{name}", config=cfg, progress=False)
+            self.reference[name] = (ref.positions, ref.jumps)
 
     def open(self):
         from tapjump.acquisition import open_sequence
@@ -676,7 +681,9 @@ def case_resume(draw, work: Path, pool: _ResumePool) -> str:
     import tapjump.tracking.pipeline as pl
 
     where_kind = draw(st.sampled_from(["before_write", "inside_write", "locate"]))
-    k = draw(st.integers(1, 12))
+    k = draw(st.integers(1, 16))
+    setting = draw(st.sampled_from(sorted(pool.configs)))
+    config = pool.configs[setting]
     out = work / "trk"
     calls = {"n": 0}
     real_path, real_text, real_locate = pl.atomic_path, pl.atomic_write_text, pl.locate_stack
@@ -707,16 +714,17 @@ def case_resume(draw, work: Path, pool: _ResumePool) -> str:
     pl.atomic_path, pl.atomic_write_text, pl.locate_stack = path_hook, text_hook, locate_hook
     interrupted = False
     try:
-        pl.track(pool.open(), out, config=pool.config, progress=False)
+        pl.track(pool.open(), out, config=config, progress=False)
     except KeyboardInterrupt:
         interrupted = True
     finally:
         pl.atomic_path, pl.atomic_write_text, pl.locate_stack = real_path, real_text, real_locate
-    where = f"resume after an interruption {where_kind} #{k}"
+    where = f"resume ({setting} settings) after an interruption {where_kind} #{k}"
     if _leftovers(work):
         raise InvariantBroken(f"{where}: temporary files left behind: {_leftovers(work)[:3]}")
-    res = pl.track(pool.open(), out, config=pool.config, progress=False)
-    for name, got, want in (("positions", res.positions, pool.positions), ("jumps", res.jumps, pool.jumps)):
+    res = pl.track(pool.open(), out, config=config, progress=False)
+    ref_pos, ref_jumps = pool.reference[setting]
+    for name, got, want in (("positions", res.positions, ref_pos), ("jumps", res.jumps, ref_jumps)):
         disk = pd.read_parquet(out / f"{name}.parquet")
         for table in (got, disk):
             if list(table.columns) != list(want.columns) or len(table) != len(want):

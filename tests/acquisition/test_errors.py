@@ -206,7 +206,7 @@ def test_zarr_cut_chunk_is_refused_not_decoded_into_garbage(tmp_path):
     out = tmp_path / "s.zarr"
     imgs = [_stack(seed=k) for k in range(2)]
     aq.write_sequence(out, imgs, taps=[0, 1], voxel_um=(1, 1, 1), format="zarr")
-    chunk = sorted(p for p in (out / "0").rglob("*") if p.is_file() and p.name != "zarr.json")[0]
+    chunk = min(p for p in (out / "0").rglob("*") if p.is_file() and p.name != "zarr.json")
     raw = chunk.read_bytes()
     seq = aq.open_sequence(out)
     np.testing.assert_array_equal(seq[0], imgs[0])
@@ -313,3 +313,35 @@ def test_one_slice_stack_refused(tmp_path):
     with pytest.raises(aq.SequenceError, match=r"one-slice stack \(1, 4, 4\) is a single section"):
         aq.write_sequence(tmp_path / "one", [np.zeros((1, 4, 4), np.uint8)], taps=[0], voxel_um=(1, 1, 1))
     assert not (tmp_path / "one").exists()
+
+
+@pytest.mark.parametrize("flavour", ["shaped", "imagej", "plain", "ome"])
+def test_no_flipped_bit_of_a_stack_reads_as_another_image(tmp_path, flavour):
+    """Every single-bit flip (bits 0 and 7 of each byte) of a small uint16 stack: refused, or read with at
+    most the flipped pixel changed; never a shorter, shifted or reordered stack."""
+    import warnings
+
+    import tifffile
+
+    a = np.arange(3 * 7 * 5, dtype=np.uint16).reshape(3, 7, 5)
+    kw = {"shaped": {}, "imagej": {"imagej": True, "metadata": {"axes": "ZYX"}}, "plain": {"metadata": None},
+          "ome": {"ome": True, "metadata": {"axes": "ZYX"}}}[flavour]
+    path = tmp_path / "s.tif"
+    tifffile.imwrite(path, a, photometric="minisblack", **kw)
+    raw = path.read_bytes()
+    read = refused = 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for i in range(len(raw)):
+            for bit in (1, 128):
+                b = bytearray(raw)
+                b[i] ^= bit
+                path.write_bytes(bytes(b))
+                try:
+                    img = aq.open_sequence(path, voxel_um=(24, 12, 12))[0]
+                except aq.SequenceError:
+                    refused += 1
+                    continue
+                read += 1
+                assert img.shape == a.shape and np.count_nonzero(img != a) <= 1, (flavour, i, bit)
+    assert read > 0 and refused > 0

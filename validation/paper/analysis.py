@@ -38,6 +38,7 @@ import pandas as pd
 
 from tapjump.conventions import JUMP_D
 from tapjump.files import atomic_path
+from tapjump.outputs import fingerprint
 
 __all__ = ["analyse_run", "trajectory_bead", "ANALYSIS_VERSION"]
 
@@ -69,7 +70,8 @@ def trajectory_bead(run, max_tap: int) -> dict | None:
 def _key(cfg, run, bead) -> dict:
     return {"version": ANALYSIS_VERSION, "taps": int(cfg.taps), "hist_taps": list(cfg.hist_taps),
             "trajectory_taps": int(cfg.trajectory_taps), "walkers": int(cfg.walkers), "bead": bead,
-            "created_utc": run.meta.get("created_utc"), "phi_rows": int(len(run.phi))}
+            "created_utc": run.meta.get("created_utc"), "phi_rows": int(len(run.phi)),
+            "files": fingerprint(run.path / "phi.csv") | fingerprint(run.path / "run.json")}
 
 
 def _jump_regions(run, T: int, early: int) -> dict:
