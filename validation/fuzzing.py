@@ -576,10 +576,20 @@ COMMAND_OPTIONS = {
 }
 
 
+def _commands() -> list[str]:
+    """The commands drawn: ``view`` only where it can open a window (no napari, or a display)."""
+    import importlib.util
+
+    names = sorted(COMMAND_OPTIONS)
+    if importlib.util.find_spec("napari") is not None and not os.environ.get("DISPLAY"):
+        names.remove("view")    # Qt aborts the process without a display
+    return names
+
+
 def _cli_argv(draw, pool: _CliPool, work: Path) -> tuple[list[str], Path | None]:
     import hypothesis.strategies as st
 
-    command = draw(st.sampled_from(sorted(COMMAND_OPTIONS)))
+    command = draw(st.sampled_from(_commands()))
     sane = draw(st.integers(0, 3)) == 0     # a quarter of the cases: a sound input and a new output
     inputs = {"seq": pool.seq, "tracked": pool.tracked, "foreign": pool.foreign, "afile": pool.afile,
               "missing": pool.root / "missing", "badtif": pool.badtif, "nantif": pool.nantif, "table": pool.table}
@@ -623,6 +633,23 @@ def _cli_argv(draw, pool: _CliPool, work: Path) -> tuple[list[str], Path | None]
     return argv, out
 
 
+@contextlib.contextmanager
+def _no_event_loop():
+    """``tapjump view`` opens its window and returns at once (napari's event loop is not entered), then closes."""
+    try:
+        import napari
+    except ImportError:
+        yield
+        return
+    real = napari.run
+    napari.run = lambda *a, **k: None
+    try:
+        yield
+    finally:
+        napari.run = real
+        napari.Viewer.close_all()
+
+
 def case_cli(draw, work: Path, pool: _CliPool) -> str:
     """One console command with random inputs, options and output path."""
     from tapjump.cli import main
@@ -631,7 +658,7 @@ def case_cli(draw, work: Path, pool: _CliPool) -> str:
     where = "tapjump " + " ".join(argv)
     err, stdout = io.StringIO(), io.StringIO()
     code = None
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(stdout):
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(stdout), _no_event_loop():
         try:
             code = main(argv)
         except SystemExit as exc:      # argparse: a usage error

@@ -135,10 +135,11 @@ def test_view_layers_are_built_without_a_window(tmp_path):
     seq = aq.write_sequence(tmp_path / "seq", iter(imgs), taps=[10, 11, 12], voxel_um=(24.0, 12.0, 12.0),
                             origin_um=(5.0, 6.0, 7.0), diameter_um=D)
     seq = aq.open_sequence(seq)
-    cat = pd.DataFrame({"tap": [11], "particle": [3], "x_um": [1.0], "y_um": [2.0], "z_um": [3.0]})
+    cat = pd.DataFrame({"tap": [11], "particle": [3], "x_um": [1.0], "y_um": [2.0], "z_um": [3.0],
+                        "x_before_um": [101.0], "y_before_um": [52.0], "z_before_um": [33.0], "d_D": [0.2]})
     layers = layer_data(pos, seq=seq, catalogue=cat, diameter_um=D)
     kinds = [(kw["name"], kind) for _, kw, kind in layers]
-    assert kinds == [("images", "image"), ("beads", "points"), ("tracks", "tracks"), ("jumps", "points")]
+    assert kinds == [("images", "image"), ("beads", "points"), ("tracks", "tracks"), ("jumps", "vectors")]
     img, ikw, _ = layers[0]
     assert img.shape == (3, 4, 8, 8) and ikw["scale"] == (1.0, 24.0, 12.0, 12.0)
     assert ikw["translate"] == (0.0, 5.0, 6.0, 7.0)
@@ -152,7 +153,21 @@ def test_view_layers_are_built_without_a_window(tmp_path):
     key = tracks[:, 0] * 100 + tracks[:, 1]
     assert np.all(np.diff(key) > 0)                        # sorted by track, then time, as napari requires
     assert list(tracks[tracks[:, 0] == 0][:, 1]) == [1, 2]
-    np.testing.assert_allclose(layers[3][0], [[1, 3.0, 2.0, 1.0]])
+    # the jump: from its place before, along the step to its place after, at the jump's image (t = 1)
+    np.testing.assert_allclose(layers[3][0], [[[1, 33.0, 52.0, 101.0], [0, -30.0, -50.0, -100.0]]])
+    assert layers[3][1]["metadata"]["catalogue"][0]["frame"] == 1
+    np.testing.assert_allclose(pkw["features"]["r_um"], D / 2)       # no r_um in the table: D / 2 each
+
+
+def test_sections_are_the_discs_a_slice_cuts_from_each_bead():
+    from tapjump.analysis.view import section_points
+
+    centres = np.array([[0, 300.0, 10, 10], [0, 480.0, 20, 20], [0, 700.0, 30, 30], [1, 300.0, 40, 40]])
+    pts, d = section_points(centres, np.full(4, 300.0), t=0, z=300.0)
+    np.testing.assert_allclose(pts[:, 2], [10, 20])                        # the third is 400 µm away, the fourth later
+    np.testing.assert_allclose(d, [600.0, 2 * np.sqrt(300.0**2 - 180.0**2)])
+    assert np.all(pts[:, 1] == 300.0)
+    assert section_points(centres[:, 1:], np.full(4, 300.0), 0, 300.0)[0].shape == (0, 4)   # sections: no z
 
 
 def test_view_without_napari_says_how_to_install_it(tmp_path, monkeypatch):
@@ -167,7 +182,7 @@ def test_view_without_napari_says_how_to_install_it(tmp_path, monkeypatch):
 
     monkeypatch.setattr(builtins, "__import__", no_napari)
     with pytest.raises(ParameterError, match=r"needs napari.*pip install -e '\.\[view\]'"):
-        from tapjump.analysis.view import view
+        from tapjump.analysis.napari_plugin import view
         view(tmp_path)
     assert main(["view", str(tmp_path)]) == 2
 
