@@ -64,7 +64,7 @@ def _file_fingerprint(f: Path) -> str:
     return f"sha256(size,head,middle,tail):{h.hexdigest()}"
 
 
-def fingerprint(path) -> dict:
+def fingerprint(path, *, exclude=()) -> dict:
     """Content fingerprint of a file, or of every file under a folder (zarr store, per-tap folder).
 
     Parameters
@@ -72,6 +72,8 @@ def fingerprint(path) -> dict:
     path : path-like
         File or folder.  Hidden files (names starting with ``.``) and
         tapjump's own manifests are left out.
+    exclude : sequence of path-like
+        Folders inside ``path`` to leave out (an output written inside its input folder).
 
     Returns
     -------
@@ -85,10 +87,12 @@ def fingerprint(path) -> dict:
         return {path.name: _file_fingerprint(path)}
     if not path.is_dir():
         return {}
+    skip = [Path(e).resolve() for e in exclude]
     out = {}
     for f in sorted(path.rglob("*")):
         rel = f.relative_to(path)
-        if f.is_file() and not any(p.startswith(".") for p in rel.parts) and f.name != MANIFEST:
+        if f.is_file() and not any(p.startswith(".") for p in rel.parts) and f.name != MANIFEST \
+                and not any(_inside(f.resolve(), e) for e in skip):
             out[rel.as_posix()] = _file_fingerprint(f)
     return out
 
@@ -147,7 +151,8 @@ def differences(old: dict, new: dict, limit: int = 6) -> list[str]:
         _flat({k: new.get(k) for k in ("command", "version", "inputs", "settings")})
     lines = []
     for k in sorted(set(a) | set(b)):
-        if a.get(k, "(none)") != b.get(k, "(none)"):
+        # compared as JSON text: NaN (a section's unknown dz) equals NaN
+        if json.dumps(a.get(k, "(none)")) != json.dumps(b.get(k, "(none)")):
             lines.append(f"{k}: {_short(a.get(k, '(none)'))} -> {_short(b.get(k, '(none)'))}")
     if len(lines) > limit:
         lines = lines[:limit] + [f"... and {len(lines) - limit} more"]

@@ -161,16 +161,16 @@ def _blocks(n: int, k: int) -> list[list[int]]:
     return [list(range(a, b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
-def track_manifest(seq, config: TrackConfig, diameter_um: float) -> dict:
+def track_manifest(seq, config: TrackConfig, diameter_um: float, files: dict) -> dict:
     """The manifest of a ``track`` output: the sequence's identity and every setting that changes the result.
 
-    A rerun into the same folder resumes only when this is unchanged
-    (:mod:`tapjump.outputs`).
+    ``files`` is the input's :func:`~tapjump.outputs.fingerprint`.  A rerun
+    into the same folder resumes only when this is unchanged (:mod:`tapjump.outputs`).
     """
     inputs = {"format": seq.meta.source, "n_taps": len(seq), "taps": [int(t) for t in seq.taps],
               "shape": list(seq.shape), "dtype": str(seq.dtype), "voxel_um": list(seq.voxel_um),
               "origin_um": list(seq.origin_um), "channel": seq.meta.channel, "z_direction": seq.meta.z_direction,
-              "files": fingerprint(seq.path)}
+              "files": files}
     m = make_manifest("track", inputs, {"diameter_um": float(diameter_um), "config": config.to_dict()})
     m["paths"] = {"input": str(Path(seq.path).resolve())}   # not compared: moved data resume by content
     return m
@@ -230,7 +230,10 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         out_dir = Path(tmp_dir.name)
     else:
         out_dir = Path(out)
-        prepare_folder(out_dir, track_manifest(seq, config, diameter), overwrite=overwrite, inputs=[seq.path])
+    # the input's content, once (an output written inside the input folder is not part of it)
+    files = fingerprint(seq.path, exclude=[out_dir])
+    if out is not None:
+        prepare_folder(out_dir, track_manifest(seq, config, diameter, files), overwrite=overwrite, inputs=[seq.path])
     parts = out_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
     n = len(seq)
@@ -267,7 +270,7 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         "units": {"length": "um", "d_D": "bead diameters", "frame": "image index", "x,y,z": "voxels"},
         "input": {"path": str(Path(seq.path).resolve()), "format": seq.meta.source, "n_taps": n, "shape": list(seq.shape),
                   "voxel_um": list(seq.voxel_um), "origin_um": list(seq.origin_um),
-                  "hashes": fingerprint(seq.path), "reading": seq.meta.reading,
+                  "hashes": files, "reading": seq.meta.reading,
                   "path_from_out": os.path.relpath(Path(seq.path).resolve(), out_dir.resolve())
                   if out is not None else None},
         "diameter_um": diameter,

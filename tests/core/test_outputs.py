@@ -125,3 +125,15 @@ def test_workspace_of_a_resuming_command(tmp_path):
     (foreign / "x").write_text("1")
     with pytest.raises(OutputError, match="did not write"):
         claim_workspace(foreign, "demo")
+
+
+def test_nan_settings_compare_equal_and_an_output_inside_its_input_is_left_out(tmp_path):
+    a = make_manifest("track", {"voxel_um": [float("nan"), 12.0, 12.0]}, {})
+    b = make_manifest("track", {"voxel_um": [float("nan"), 12.0, 12.0]}, {})
+    assert differences(a, b) == []                      # a section's unknown dz does not block a resume
+    seq = tmp_path / "seq"
+    (seq / "tracked" / "parts").mkdir(parents=True)
+    (seq / "tap_0.tif").write_bytes(b"x")
+    (seq / "tracked" / "parts" / "tap_000000.parquet").write_bytes(b"y")
+    assert list(fingerprint(seq, exclude=[seq / "tracked"])) == ["tap_0.tif"]
+    assert len(fingerprint(seq)) == 2

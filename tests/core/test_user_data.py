@@ -306,3 +306,20 @@ def test_convert_replaces_only_its_own_output(plain, tmp_path, capsys):
     own = tmp_path / "all.tif"
     assert main(conv[:2] + [str(own)] + conv[2:]) == 0
     assert main(conv[:2] + [str(own)] + conv[2:] + ["--overwrite"]) == 0
+
+
+def test_an_output_inside_the_input_folder_and_a_section_sequence_resume(plain, tmp_path):
+    seq = _copy(plain, tmp_path / "seq")
+    inner = seq / "tracked"
+    assert main(["track", str(seq), "--out", str(inner)] + TRACK) == 0
+    stamp = (inner / "parts" / "tap_000000.parquet").stat().st_mtime_ns
+    assert main(["track", str(seq), "--out", str(inner)] + TRACK) == 0        # its own files are not input
+    assert (inner / "parts" / "tap_000000.parquet").stat().st_mtime_ns == stamp
+    section = tmp_path / "sec"
+    section.mkdir()
+    tifffile.imwrite(section / "tap_0.tif", _plain_stack(_centres()[0], 0)[20])
+    tifffile.imwrite(section / "tap_1.tif", _plain_stack(_centres()[1], 1)[20])
+    args = ["track", str(section), "--out", str(tmp_path / "s"), "--voxel-um", "nan,12,12", "--diameter-um", "600",
+            "-q"]
+    assert main(args) == 0
+    assert main(args) == 0                                                     # dz = NaN: the same manifest
