@@ -90,7 +90,7 @@ def JumpWidget(viewer):   # a callable named like a class: napari widget contrib
             if self.sections is None or self.sections not in self.viewer.layers:
                 self.sections = self.viewer.add_points(pts, size=size if len(size) else 1.0, name="sections",
                                                        face_color="transparent", border_color="yellow",
-                                                       border_width=2, border_width_is_relative=False)
+                                                       border_width=3, border_width_is_relative=False)
                 self.viewer.layers.selection.active = beads
             else:
                 self.sections.data = pts

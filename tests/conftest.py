@@ -1,14 +1,23 @@
-"""Shared test configuration: strict numerics and the real-data location."""
+"""Shared test configuration: strict numerics, the real-data location, napari's settings apart."""
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+# napari keeps window sizes and reader choices in the user's settings; the tests start from its defaults
+if "NAPARI_CONFIG" not in os.environ:
+    _napari_dir = tempfile.mkdtemp(prefix="tapjump-napari-")
+    os.environ["NAPARI_CONFIG"] = str(Path(_napari_dir) / "settings.yaml")
+    atexit.register(shutil.rmtree, _napari_dir, ignore_errors=True)
 
 #: The shared folder beside the repository (CI has it; a bare clone may not).
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"

@@ -96,10 +96,20 @@ def viewer():
 
 
 def _screenshot(v):
+    """The canvas once drawing has settled (two screenshots alike): on a busy machine layers draw late."""
+    import time
+
     from qtpy.QtWidgets import QApplication
 
-    QApplication.processEvents()
-    return v.screenshot(canvas_only=True, flash=False)[..., :3].astype(int)
+    last = None
+    for _ in range(50):
+        QApplication.processEvents()
+        shot = v.screenshot(canvas_only=True, flash=False)[..., :3].astype(int)
+        if last is not None and shot.shape == last.shape and np.array_equal(shot, last):
+            return shot
+        last = shot
+        time.sleep(0.05)
+    return last
 
 
 def test_the_plugin_opens_a_tracked_folder_in_a_window(tracked, viewer):
@@ -141,7 +151,8 @@ def test_the_window_shows_dark_beads_ringed_by_their_sections(tracked, viewer):
     assert shot.std() > 20                                                  # not blank
     rows, cols = np.nonzero(lum > 40)                                       # the image: bright noisy fluid
     box = lum[rows.min():rows.max() + 1, cols.min():cols.max() + 1]
-    yellow = (shot[..., 0] > 150) & (shot[..., 1] > 150) & (shot[..., 2] < 120)
+    r, g, b = shot[..., 0], shot[..., 1], shot[..., 2]
+    yellow = (r > 90) & (g > 90) & (b < 0.5 * np.minimum(r, g))           # yellow, also where antialiased
     from scipy import ndimage
 
     discs, n = ndimage.label(box < 15)
