@@ -167,6 +167,18 @@ def _check_sequence(seq, where):
     return imgs
 
 
+def _open_checked(path, where, **kw):
+    """Open ``path`` and read every image under :func:`_check_sequence`; None where it is refused."""
+    from tapjump.acquisition import open_sequence
+    from tapjump.errors import TapjumpError
+
+    try:
+        seq = open_sequence(path, **kw)
+        return seq, _check_sequence(seq, where)
+    except TapjumpError:
+        return None
+
+
 def _compare(imgs, expected, allowed_diff: int, where):
     if len(imgs) != len(expected):
         raise InvariantBroken(f"{where}: {len(imgs)} images read where {len(expected)} were written")
@@ -218,8 +230,6 @@ def case_tiff(draw, work: Path) -> str:
     import hypothesis.strategies as st
     import tifffile
 
-    from tapjump.acquisition import open_sequence
-    from tapjump.errors import TapjumpError
 
     dims = draw(st.sampled_from(["1px", "2d", "3d", "3d", "4d", "5d", "zero"]))
     dtype = np.dtype(draw(st.sampled_from(DTYPES)))
@@ -303,11 +313,10 @@ def case_tiff(draw, work: Path) -> str:
         else:
             kw["diameter_um"] = draw(st.sampled_from([-600.0, 0.0, math.nan, math.inf]))
     where = f"tiff {dims} {dtype} {writer} {layout} mutation={mutation} options={kw}"
-    try:
-        seq = open_sequence(target, **kw)
-        imgs = _check_sequence(seq, where)
-    except TapjumpError:
+    opened = _open_checked(target, where, **kw)
+    if opened is None:
         return "refused"
+    seq, imgs = opened
     if not honest:
         return "read"
     # what should have been read
@@ -349,8 +358,6 @@ def case_sidecar(draw, work: Path) -> str:
     import hypothesis.strategies as st
     import tifffile
 
-    from tapjump.acquisition import open_sequence
-    from tapjump.errors import TapjumpError
 
     folder = work / "taps"
     folder.mkdir()
@@ -372,11 +379,10 @@ def case_sidecar(draw, work: Path) -> str:
         text = draw(st.binary(max_size=200)).decode("latin-1")
     (folder / "sequence.json").write_text(text, encoding="latin-1")
     where = f"sidecar {text[:120]!r}"
-    try:
-        seq = open_sequence(folder)
-        imgs = _check_sequence(seq, where)
-    except TapjumpError:
+    opened = _open_checked(folder, where)
+    if opened is None:
         return "refused"
+    seq, imgs = opened
     d = seq.meta.diameter_um
     if d is not None and not (math.isfinite(d) and d > 0):
         raise InvariantBroken(f"{where}: opened with bead diameter {d}")
@@ -393,8 +399,7 @@ def case_zarr(draw, work: Path) -> str:
     """A store written by tapjump, then damaged: chunks deleted, cut or flipped, metadata rewritten."""
     import hypothesis.strategies as st
 
-    from tapjump.acquisition import open_sequence, write_sequence
-    from tapjump.errors import TapjumpError
+    from tapjump.acquisition import write_sequence
 
     rng = np.random.default_rng(draw(st.integers(0, 2**31 - 1)))
     n = draw(st.integers(1, 3))
@@ -432,11 +437,10 @@ def case_zarr(draw, work: Path) -> str:
     elif kind == "delete_meta" and meta:
         draw(st.sampled_from(meta)).unlink()
     where = f"zarr {dtype} {shape} x {n} damage={kind}"
-    try:
-        seq = open_sequence(store)
-        imgs = _check_sequence(seq, where)
-    except TapjumpError:
+    opened = _open_checked(store, where)
+    if opened is None:
         return "refused"
+    seq, imgs = opened
     if kind in ("none", "delete_chunk", "cut_chunk"):
         expected = [a[::-1] if seq.meta.z_direction == "down" else a for a in written]
         _compare(imgs, expected, 0, where)
