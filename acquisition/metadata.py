@@ -80,7 +80,7 @@ class Container:
         try:
             diameter = float(d["diameter_um"])
             axis = tuple(float(v) for v in d["axis_yx_um"])
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:
             raise SequenceError(path, f"container entry is incomplete or not numeric ({exc})",
                                 "give 'diameter_um' (a number) and 'axis_yx_um' ([y, x] numbers)") from None
         if not (math.isfinite(diameter) and diameter > 0) or len(axis) != 2 or not all(map(math.isfinite, axis)):
@@ -167,6 +167,16 @@ class SequenceMeta:
         return d
 
 
+def _finite_number(v) -> bool:
+    """True for a JSON number that is finite as a float (an integer too large for a float is not)."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    try:
+        return math.isfinite(float(v))
+    except OverflowError:
+        return False
+
+
 def _number_list(value, n, key, path, allow_null=False):
     if not isinstance(value, (list, tuple)) or len(value) != n:
         raise SequenceError(path, f"'{key}' must be a list of {n} numbers, got {value!r}",
@@ -176,7 +186,7 @@ def _number_list(value, n, key, path, allow_null=False):
         if v is None and allow_null:
             out.append(math.nan)
             continue
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        if not _finite_number(v):
             raise SequenceError(path, f"'{key}' holds {v!r}, not a finite number",
                                 f"write '{key}' as finite numbers")
         out.append(float(v))
@@ -227,7 +237,7 @@ def read_sidecar(path: str | os.PathLike) -> dict:
     for key in ("diameter_um", "z_scale", "z_floor_um"):
         if key in raw:
             v = raw[key]
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            if not _finite_number(v):
                 raise SequenceError(path, f"'{key}' must be a finite number, got {v!r}", f"write '{key}' as a number")
             if key != "z_floor_um" and v <= 0:
                 raise SequenceError(path, f"'{key}' must be positive, got {v!r}", f"write '{key}' as a positive number")
@@ -244,8 +254,8 @@ def read_sidecar(path: str | os.PathLike) -> dict:
         out["channel"] = raw["channel"]
     if "gamma" in raw:
         g = raw["gamma"]
-        if not isinstance(g, list) or not all(v is None or (isinstance(v, (int, float)) and not isinstance(v, bool)) for v in g):
-            raise SequenceError(path, "'gamma' must be a list of numbers (null for unknown)",
+        if not isinstance(g, list) or not all(v is None or _finite_number(v) for v in g):
+            raise SequenceError(path, "'gamma' must be a list of finite numbers (null for unknown)",
                                 "write one tap intensity per image, e.g. [6.0, 6.1, ...]")
         out["gamma"] = tuple(math.nan if v is None else float(v) for v in g)
     if "taps" in raw:

@@ -49,20 +49,32 @@ def atomic_path(final: str | os.PathLike, *, overwrite: bool = True):
     except BaseException:
         _remove(tmp)
         raise
+    _commit(tmp, final)
+
+
+def _commit(tmp: Path, final: Path) -> None:
+    """Rename ``tmp`` to ``final``; on any failure ``final`` is as before and ``tmp`` is gone.
+
+    An existing ``final`` is moved aside under a hidden ``.old-`` name first and removed only once
+    the new one is in place.  Nothing happens when ``tmp`` was never made.
+    """
     if not tmp.exists():
         return
-    if final.exists():
-        old = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
-        os.replace(final, old)
-        try:
+    try:
+        if final.exists():
+            old = final.with_name(f".{final.name}.old-{uuid.uuid4().hex[:8]}")
+            os.replace(final, old)
+            try:
+                os.replace(tmp, final)
+            except BaseException:
+                os.replace(old, final)
+                raise
+            _remove(old)
+        else:
             os.replace(tmp, final)
-        except BaseException:
-            os.replace(old, final)
-            _remove(tmp)
-            raise
-        _remove(old)
-    else:
-        os.replace(tmp, final)
+    except BaseException:
+        _remove(tmp)
+        raise
 
 
 def _umask() -> int:
@@ -81,8 +93,8 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
-        os.chmod(tmp, 0o666 & ~_umask())   # mkstemp makes 0600; a written file gets the usual permissions
-        with os.fdopen(fd, "wb") as fh:
+        with os.fdopen(fd, "wb") as fh:        # closes fd whatever happens next
+            os.chmod(tmp, 0o666 & ~_umask())   # mkstemp makes 0600; a written file gets the usual permissions
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())

@@ -2,8 +2,8 @@
 
 Run from the repository root (the package installed editable, as the README says)::
 
-    python tests/mutation_probes.py            # every probe
-    python tests/mutation_probes.py dilation   # the probes whose name contains "dilation"
+    python tests/mutation/probes.py            # every probe
+    python tests/mutation/probes.py dilation   # the probes whose name contains "dilation"
 
 Each probe replaces one piece of source text, runs the tests that should notice, and puts the file
 back (also on Ctrl-C).  A probe the tests do not notice is reported as SURVIVED and the command exits 1.
@@ -16,7 +16,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 #: (name, file, original text, mutated text, tests that must fail)
 PROBES = [
@@ -50,8 +50,8 @@ PROBES = [
      "beta = (d_dummy - d_pair) / (d_dummy + d_spur)", "beta = (d_dummy - d_pair) / d_dummy",
      ["tests/validation/test_isbi.py"]),
     ("atomic path: temporary left on an exception", "tapjump/files.py",
-     "    except BaseException:\n        _remove(tmp)\n        raise\n    if not tmp.exists():",
-     "    except BaseException:\n        raise\n    if not tmp.exists():", ["tests/core/test_files.py"]),
+     "    except BaseException:\n        _remove(tmp)\n        raise\n    _commit(tmp, final)",
+     "    except BaseException:\n        raise\n    _commit(tmp, final)", ["tests/core/test_files.py"]),
     ("atomic path: writes in place", "tapjump/files.py",
      '    tmp = final.with_name(f".{final.name}.tmp-{uuid.uuid4().hex[:8]}")', "    tmp = final",
      ["tests/core/test_files.py"]),
@@ -73,7 +73,7 @@ def run_probe(name, rel, old, new, tests) -> bool:
         raise SystemExit(f"{rel} has uncommitted changes: commit or stash them first (the probe rewrites the file)")
     text = path.read_text()
     if text.count(old) != 1:
-        raise SystemExit(f"probe {name!r}: the text to mutate is not (once) in {rel}; update tests/mutation_probes.py")
+        raise SystemExit(f"probe {name!r}: the text to mutate is not (once) in {rel}; update tests/mutation/probes.py")
     try:
         path.write_text(text.replace(old, new))
         res = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
