@@ -16,8 +16,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tapjump.errors import ParameterError
 from tapjump.cli import main
+from tapjump.errors import ParameterError
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +42,44 @@ def _score(positions, seq, truth, params):
                  origin_um=seq.origin_um, render_params=params)
 
 
+def _independent_scores(positions, truth, diameter_um):
+    """Recall, precision and centre RMSE per axis (D), scored here in plain numpy, not by validation.score.
+
+    The rules of docs/validation.md and validation/score.py: per tap, a found bead matches the true bead
+    nearest to it if that is closer than the gate of 0.5 R (true beads are at least D apart, so at most one
+    is that close), one found bead per true bead (the nearest keeps it).  Scored are the true beads with at
+    least half of their volume imaged (``visible >= 0.5``); a found bead matched to an unscored (cut) one is
+    neither a hit nor a false positive; a found bead matched to none is a false positive.
+    """
+    xyz = ["x_um", "y_um", "z_um"]
+    gate = 0.25 * diameter_um
+    hits = false = n_scored = n_cut = 0
+    errors = []
+    for tap, tr in truth.groupby("tap"):
+        t = tr[xyz].to_numpy(float)
+        scored = tr["visible"].to_numpy(float) >= 0.5
+        n_scored += int(scored.sum())
+        f = positions.loc[positions["tap"] == tap, xyz].to_numpy(float)
+        if len(f) == 0:
+            continue
+        dist = np.linalg.norm(f[:, None, :] - t[None, :, :], axis=2)        # found x true, brute force
+        nearest = dist.argmin(axis=1)
+        owner = {}
+        for i in np.argsort(dist[np.arange(len(f)), nearest]):
+            if dist[i, nearest[i]] < gate and nearest[i] not in owner:
+                owner[nearest[i]] = i
+        false += len(f) - len(owner)
+        for k, i in owner.items():
+            if scored[k]:
+                hits += 1
+                errors.append(f[i] - t[k])
+            else:
+                n_cut += 1
+    rmse = np.sqrt(np.mean(np.square(errors), axis=0)) / diameter_um
+    return {"recall": hits / n_scored, "precision": hits / (hits + false), "n_cut": n_cut,
+            "rmse_x_D": rmse[0], "rmse_y_D": rmse[1], "rmse_z_D": rmse[2]}
+
+
 def test_tracker_row_matches_an_independent_scoring(report):
     from tapjump.validation.bench.track import run_dir_name
 
@@ -51,13 +89,21 @@ def test_tracker_row_matches_an_independent_scoring(report):
     seq, truth, params = _scene(report)
     run_dir = report / "track" / "runs" / "quick" / run_dir_name("fast, psf given")
     pos = pd.read_parquet(run_dir / "positions.parquet")
-    sc = _score(pos, seq, truth, params)
+    D = seq.diameter_um or 600.0
+    mine = _independent_scores(pos, truth, D)
+    # the scene has beads cut by the faces that the tracker finds: the rule for them matters here (counted as
+    # false positives they would halve the precision)
+    assert mine["n_cut"] >= 5
+    # recall and precision are ratios of counts: a miscount moves them by 1 / (beads scored or found) or more
+    assert row["recall"] == pytest.approx(mine["recall"], abs=1e-9)
+    assert row["precision"] == pytest.approx(mine["precision"], abs=1e-9)
+    # a pair matched wrongly, one left out or one scored that should not be, moves an RMSE by percents
     for a in "xyz":
-        assert row[f"rmse_{a}_D"] == pytest.approx(sc.value(f"rmse_{a}_D"), rel=1e-9)
-    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(sc.value(f"rmse_{a}_D") ** 2 for a in "xyz") / 3))
-    assert row["recall"] == pytest.approx(sc.value("recall"))
-    assert row["precision"] == pytest.approx(sc.value("precision"))
-    assert row["rmse_over_crb_x"] == pytest.approx(sc.value("rmse_over_crb_x"))
+        assert row[f"rmse_{a}_D"] == pytest.approx(mine[f"rmse_{a}_D"], rel=1e-6)
+    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(mine[f"rmse_{a}_D"] ** 2 for a in "xyz") / 3), rel=1e-6)
+    # the Cramer-Rao ratio: the independent RMSE over the bound the score reports for this scene's image model
+    sc = _score(pos, seq, truth, params)
+    assert row["rmse_over_crb_x"] == pytest.approx(mine["rmse_x_D"] * D / sc.value("crb_x_um"), rel=1e-6)
     # the per-tap timings are the tracker's own, from its run.json
     run = json.loads((run_dir / "run.json").read_text())
     assert row["first_tap_s"] == pytest.approx(run["taps"][0]["seconds"])
@@ -70,13 +116,14 @@ def test_trackpy_row_exists_and_is_scored(report):
     from tapjump.validation.bench.track import trackpy_baseline
 
     row = pd.read_csv(report / "track" / "bench_track.csv").set_index("method").loc["trackpy tuned"]
-    seq, truth, params = _scene(report)
+    seq, truth, _ = _scene(report)
     pos, secs, link_s = trackpy_baseline(seq, diameter_um=seq.diameter_um or 600.0, variant="tuned")
     assert len(secs) == len(seq) and link_s >= 0 and pos["particle"].notna().all()
-    sc = _score(pos, seq, truth, params)
-    assert sc.value("recall") > 0.5   # the tuned variant finds most beads of the quick scene
-    assert row["recall"] == pytest.approx(sc.value("recall"))
-    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(sc.value(f"rmse_{a}_D") ** 2 for a in "xyz") / 3))
+    mine = _independent_scores(pos, truth, seq.diameter_um or 600.0)
+    assert mine["recall"] > 0.5   # the tuned variant finds most beads of the quick scene
+    assert row["recall"] == pytest.approx(mine["recall"], abs=1e-9)
+    assert row["precision"] == pytest.approx(mine["precision"], abs=1e-9)
+    assert row["rmse_D"] == pytest.approx(math.sqrt(sum(mine[f"rmse_{a}_D"] ** 2 for a in "xyz") / 3), rel=1e-6)
     assert row["first_tap_s"] > 0 and row["later_tap_s"] > 0
 
 
