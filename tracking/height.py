@@ -72,9 +72,10 @@ def stack_heights(norm, seeds_um, geometry: Geometry, *, sigma_z_um: float, pad_
     is the axial blur (PSF and voxel) added back to the fitted radius; ``pad_um``
     how far around a bead its neighbours are looked for.
 
-    Slices whose dark area is below 30 % of the bead's largest section, or
-    farther than 0.8 R from the current height, are left out (caps are
-    dominated by blur and neighbours).
+    Slices whose dark area is at most 30 % of the bead's largest section, or
+    0.8 R or farther from the seed's height, are left out (caps are
+    dominated by blur and neighbours).  A fitted height more than 0.5 R from
+    the seed is not taken: the seed's own estimate stays.
 
     ``step`` > 1 measures the slice areas on every step-th row and column only.
 

@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 
 
 def _fast_shape(shape) -> tuple:
-    """The largest shape <= ``shape`` whose FFT is fast (factors 2, 3, 5, ...; 166 -> 162, 86 -> 84)."""
+    """The largest shape <= ``shape`` whose FFT is fast (factors 2, 3, 5, ...; 166 -> 162, 86 -> 81)."""
     from scipy import fft
 
     out = []
@@ -239,7 +239,8 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
         position where it would touch the wall (a rendered cylinder cut out of
         a periodic packing loses and gains beads there).
     container : tapjump.tracking.detect.Container, optional
-        The container wall found in the images (image-frame µm).
+        The container wall found in the first tap (image-frame µm); positions are compared with
+        it after removing the stage shifts, so the wall moves with the stage.
 
     Returns
     -------
@@ -274,7 +275,7 @@ def link_taps(beads: pd.DataFrame, *, diameter_um: float, search_range_D: float 
             ok &= df["visible"].to_numpy(float) >= 0.9
         if container is not None:
             ay, ax = container.axis_yx_um
-            rho = np.hypot(df["y_um"].to_numpy(float) - ay, df["x_um"].to_numpy(float) - ax)
+            rho = np.hypot(reg[:, 1] - ay, reg[:, 2] - ax)   # the wall of the first tap: its frame, as reg
             ok &= rho < 0.5 * container.diameter_um - 0.6 * diameter_um
         before = df["particle"].nunique()
         df["particle"] = stitch_jumps(df["frame"].to_numpy(), df["particle"].to_numpy(), reg, ok,
