@@ -58,7 +58,8 @@ def test_mutmut_modules_and_tests_exist(campaign, cfg):
         assert campaign.repo_to_stage(rel, mapping) == staged
         assert "_kernels" not in rel          # numba kernels cannot be mutated through mutmut's trampolines
     for t in mm["pytest_add_cli_args_test_selection"]:
-        assert (ROOT / t).is_file(), f"[tool.mutmut] selects {t}, which does not exist"
+        path = t.split("=", 1)[1].split("::")[0] if t.startswith("--deselect=") else t
+        assert (ROOT / path).is_file(), f"[tool.mutmut] names {t}, whose file does not exist"
 
 
 def test_installed_layout_mapping(campaign, cfg):
