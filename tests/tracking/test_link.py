@@ -349,6 +349,20 @@ def test_the_wall_test_moves_with_the_stage():
     assert _ids(link_taps(moved, diameter_um=D, shifts=shifts, container=on_edge), 0) == 2
 
 
+def test_the_wall_test_reads_y_and_x_each_from_its_own_column():
+    """The wall lies along +y of the jump's end (the axis 5640 um = 10 D - 0.6 D away in y, the same x), the
+    scene moved 300 um in x so that the end's y and x differ: refused on the edge, joined 1 um inside."""
+    from tapjump.tracking.detect import Container
+
+    beads = _sparse(4, {2: {0: (0, 900, 0)}})
+    beads["x_um"] = beads["x_um"] + 300.0
+    end = beads[(beads.truth == 0) & (beads.tap == 1)].iloc[0]
+    assert abs(float(end.y_um) - float(end.x_um)) > 100.0
+    ay, ax = float(end.y_um) + 5640.0, float(end.x_um)
+    assert _ids(link_taps(beads, diameter_um=D, container=Container((ay - 1.0, ax), 20 * D)), 0) == 1
+    assert _ids(link_taps(beads, diameter_um=D, container=Container((ay, ax), 20 * D)), 0) == 2
+
+
 def test_link_reads_columns_of_any_dtype():
     """Object columns (a table assembled from mixed records) are read as numbers: positions, visibility and
     shifts; the answer is the float table's."""
