@@ -7,6 +7,7 @@ import pytest
 from analysis_helpers import D, table
 
 import tapjump.acquisition as aq
+from figure_helpers import axes_boxes, hue_mask, near, on_circle, read_rgb, to_px
 from tapjump.analysis import gallery as gal
 from tapjump.analysis.jumpstats import threshold_jumps
 from tapjump.tracking.geometry import Geometry
@@ -15,73 +16,6 @@ from tapjump.tracking.refine import model_image
 VOX = (24.0, 24.0, 24.0)
 SHAPE = (40, 80, 80)
 
-
-# ------------------------------------- reading the figures back (PNG pixels; as in tests/validation/test_demo_validate.py)
-def _rgb(path):
-    """The PNG's RGB pixels, floats in [0, 1], (rows, columns, 3)."""
-    import matplotlib.image as mpimg
-
-    return np.asarray(mpimg.imread(path), float)[..., :3]
-
-
-def _colour(rgb, name, dh=0.03):
-    """Pixels of the hue of matplotlib colour ``name`` (antialiased onto white, black or grey: same hue)."""
-    from matplotlib.colors import rgb_to_hsv, to_rgb
-
-    hsv, want = rgb_to_hsv(np.clip(rgb, 0, 1)), rgb_to_hsv(np.array(to_rgb(name)))
-    d = np.abs(hsv[..., 0] - want[0])
-    return (np.minimum(d, 1 - d) < dh) & (hsv[..., 1] > 0.35) & (hsv[..., 2] > 0.2)
-
-
-def _axes_boxes(rgb, min_px=40):
-    """(top, bottom, left, right) pixel rows/columns of every axes frame (its four dark 1-px spines), row-major.
-
-    A spine is a dark vertical run with white figure background beside it on the outside; two spines of the
-    same height joined by dark rows at top and bottom make a frame (tick marks and data do not).
-    """
-    dark = rgb.max(axis=2) < 0.35
-    white = rgb.min(axis=2) > 0.99
-    pad = np.zeros((1, dark.shape[1]), np.int8)
-    edges = np.diff(np.vstack([pad, dark.astype(np.int8), pad]), axis=0)
-    runs = []
-    for c in range(1, dark.shape[1] - 1):
-        for a, b in zip(np.flatnonzero(edges[:, c] == 1), np.flatnonzero(edges[:, c] == -1) - 1):
-            if b - a >= min_px:
-                runs.append((c, a, b))
-    lefts = [(c, a, b) for c, a, b in runs if white[a:b + 1, max(c - 2, 0):c].any(axis=1).mean() > 0.8]
-    rights = [(c, a, b) for c, a, b in runs if white[a:b + 1, c + 1:c + 3].any(axis=1).mean() > 0.8]
-    boxes = set()
-    for l, t1, b1 in lefts:
-        for r, t2, b2 in rights:
-            if r - l >= min_px and abs(t1 - t2) <= 6 and abs(b1 - b2) <= 6:
-                rows = [k for k in range(min(t1, t2), max(b1, b2) + 1) if dark[k, l:r + 1].mean() > 0.95]
-                if rows and rows[-1] - rows[0] >= min_px:
-                    boxes.add((rows[0], rows[-1], l, r))
-    return sorted(boxes, key=lambda x: (x[0] // 20, x[2]))
-
-
-def _to_px(box, xlim, ylim, x, y):
-    """(row, column) of data point (x, y) in an axes frame with these limits (linear axes)."""
-    top, bottom, left, right = box
-    col = left + (x - xlim[0]) / (xlim[1] - xlim[0]) * (right - left)
-    row = bottom + (y - ylim[0]) / (ylim[1] - ylim[0]) * (top - bottom)
-    return row, col
-
-
-def _near(mask, row, col, tol=2):
-    """True where ``mask`` has a pixel within ``tol`` pixels of (row, col)."""
-    r, c = int(np.rint(row)), int(np.rint(col))
-    return bool(mask[max(r - tol, 0):r + tol + 1, max(c - tol, 0):c + tol + 1].any())
-
-
-def _on_circle(mask, box, xlim, ylim, x, y, radius, n=24, tol=1):
-    """Fraction of ``n`` points on the data circle (x, y, radius), those inside the frame, with a ``mask`` pixel
-    within ``tol`` px."""
-    top, bottom, left, right = box
-    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    pts = [_to_px(box, xlim, ylim, x + radius * np.cos(t), y + radius * np.sin(t)) for t in a]
-    pts = [(i, j) for i, j in pts if top + 2 < i < bottom - 2 and left + 2 < j < right - 2]
-    return np.mean([_near(mask, i, j, tol) for i, j in pts]) if len(pts) >= n // 3 else 1.0
 
 
 def _check_trajectory(rgb, box, pos, j, taps):
@@ -95,14 +29,14 @@ def _check_trajectory(rgb, box, pos, j, taps):
     mx, my = matplotlib.rcParams["axes.xmargin"], matplotlib.rcParams["axes.ymargin"]   # autoscaled limits
     xlim = (min(taps) - mx * (max(taps) - min(taps)), max(taps) + mx * (max(taps) - min(taps)))
     ylim = (lo - my * (hi - lo), hi + my * (hi - lo))
-    masks = {a: _colour(rgb, c) for a, c in zip("xyz", ("tab:blue", "tab:orange", "tab:green"))}
+    masks = {a: hue_mask(rgb, c) for a, c in zip("xyz", ("tab:blue", "tab:orange", "tab:green"))}
     anyc = masks["x"] | masks["y"] | masks["z"]
     for a in "xyz":
         for t in taps:            # a marker on every tap of each coordinate (before the jump they overlap at 0)
-            assert _near(masks[a] if t == j.tap else anyc, *_to_px(box, xlim, ylim, t, rel[a][t]), tol=3), (a, t)
+            assert near(masks[a] if t == j.tap else anyc, *to_px(box, xlim, ylim, t, rel[a][t]), tol=3), (a, t)
     top, bottom = box[:2]
-    c = int(np.rint(_to_px(box, xlim, ylim, j.tap - 0.5, 0.0)[1]))
-    assert _colour(rgb, "tab:red")[top + 2:bottom - 1, c - 1:c + 2].any(axis=1).mean() > 0.25   # the tap, dotted
+    c = int(np.rint(to_px(box, xlim, ylim, j.tap - 0.5, 0.0)[1]))
+    assert hue_mask(rgb, "tab:red")[top + 2:bottom - 1, c - 1:c + 2].any(axis=1).mean() > 0.25   # the tap, dotted
 
 
 def _check_slice(rgb, box, seq, img, z, centre, jumper, neighbours, *, dark_at=None, dashed_ok=True):
@@ -111,26 +45,26 @@ def _check_slice(rgb, box, seq, img, z, centre, jumper, neighbours, *, dark_at=N
 
     _, ext, zs = gal.crop_slice(seq, img, z, centre, 1.6 * D)
     xlim, ylim = (ext[0], ext[1]), (ext[2], ext[3])
-    red, cyan, yellow = _colour(rgb, "tab:red"), _colour(rgb, "tab:cyan"), _colour(rgb, "yellow")
+    red, cyan, yellow = hue_mask(rgb, "tab:red"), hue_mask(rgb, "tab:cyan"), hue_mask(rgb, "yellow")
     R = D / 2
     drawn = 0
     for x, y, zc in jumper:                               # before and after: where the slice cuts them
         if abs(zs - zc) < R:
-            assert _on_circle(red, box, xlim, ylim, x, y, math.sqrt(R * R - (zs - zc) ** 2)) > 0.7, (x, y, zc)
+            assert on_circle(red, box, xlim, ylim, x, y, math.sqrt(R * R - (zs - zc) ** 2)) > 0.7, (x, y, zc)
             drawn += 1
     for b in neighbours.itertuples():
         if abs(zs - b.z_um) < R:
-            assert _on_circle(cyan, box, xlim, ylim, b.x_um, b.y_um, math.sqrt(R * R - (zs - b.z_um) ** 2)) > 0.7, b
+            assert on_circle(cyan, box, xlim, ylim, b.x_um, b.y_um, math.sqrt(R * R - (zs - b.z_um) ** 2)) > 0.7, b
             drawn += 1
     (xb, yb, _), (xa, ya, _) = jumper
-    assert _near(yellow, *_to_px(box, xlim, ylim, xb + 0.4 * (xa - xb), yb + 0.4 * (ya - yb)))   # the arrow
+    assert near(yellow, *to_px(box, xlim, ylim, xb + 0.4 * (xa - xb), yb + 0.4 * (ya - yb)))   # the arrow
     if dark_at is not None:                               # the bead where it is in this image: dark grey pixels
         x, y, zc = dark_at
         r = 0.5 * math.sqrt(R * R - (zs - zc) ** 2)
         grey = np.ptp(rgb, axis=2) < 0.03
         vals = []
         for t in np.linspace(0, 2 * np.pi, 12, endpoint=False):
-            i, k = (int(np.rint(v)) for v in _to_px(box, xlim, ylim, x + r * np.cos(t), y + r * np.sin(t)))
+            i, k = (int(np.rint(v)) for v in to_px(box, xlim, ylim, x + r * np.cos(t), y + r * np.sin(t)))
             if grey[i, k]:
                 vals.append(rgb[i, k].mean())
         assert len(vals) >= 6 and max(vals) < 0.3
@@ -197,9 +131,9 @@ def test_gallery_writes_one_png_per_jump_and_a_contact_sheet(scene, tmp_path):
     centre = 0.5 * (before[:2] + after[:2])
     # the jump's figure: 10.5 x 6.2 in at 100 dpi; slices two by two (rows: height before, after; columns:
     # image before, after the tap) and the trajectory at the right, over both rows
-    rgb = _rgb(tmp_path / "g" / "jump_t000002_p3.png")
+    rgb = read_rgb(tmp_path / "g" / "jump_t000002_p3.png")
     assert rgb.shape[:2] == (620, 1050) and rgb.std() > 0.1
-    boxes = _axes_boxes(rgb)
+    boxes = axes_boxes(rgb)
     assert len(boxes) == 5
     traj = max(boxes, key=lambda b: b[1] - b[0])
     slices = sorted((b for b in boxes if b != traj), key=lambda b: (b[0], b[2]))
@@ -213,18 +147,18 @@ def test_gallery_writes_one_png_per_jump_and_a_contact_sheet(scene, tmp_path):
                               _neighbours(pos, tap, j.particle, here), dark_at=here)
     assert drawn >= 4 * 2 + 4 * 3 - 2          # both circles of the jumper and its three neighbours, near all
     # the contact sheet: one thumbnail, 2.1 x 2.3 in at 100 dpi, the slice at the new height after the tap
-    rgb = _rgb(tmp_path / "g" / "contact_sheet.png")
+    rgb = read_rgb(tmp_path / "g" / "contact_sheet.png")
     assert rgb.shape[:2] == (230, 210)
-    (box,) = _axes_boxes(rgb)
+    (box,) = axes_boxes(rgb)
     _check_slice(rgb, box, seq, seq.tap(t), after[2], centre, (before, after), _neighbours(pos, t, j.particle, after),
                  dark_at=after)
     # without images: the trajectory alone, 5.5 x 4.2 in, and no contact sheet
     only = gal.gallery(cat, pos, tmp_path / "t", seq=None, diameter_um=D)
     assert only.attrs["contact_sheet"] is None and sorted(p.name for p in (tmp_path / "t").iterdir()) == [
         "jump_t000002_p3.png"]
-    rgb = _rgb(tmp_path / "t" / "jump_t000002_p3.png")
+    rgb = read_rgb(tmp_path / "t" / "jump_t000002_p3.png")
     assert rgb.shape[:2] == (420, 550)
-    (box,) = _axes_boxes(rgb)
+    (box,) = axes_boxes(rgb)
     _check_trajectory(rgb, box, pos, j, taps=(0, 1, 2))
     # no jump, no picture
     none = gal.gallery(cat.iloc[:0], pos, tmp_path / "n", seq=seq, diameter_um=D)
@@ -249,7 +183,7 @@ def test_single_section_sequences_get_one_row_of_slices(tmp_path):
     assert zs == 300.0 and crop[int((500 - ext[3]) / 24), int((700 - ext[0]) / 24)] == 100
     res = gal.gallery(cat, pos, tmp_path / "g", seq=seq, diameter_um=D)
     png = tmp_path / "g" / res["png"].iloc[0]
-    rgb = _rgb(png)
+    rgb = read_rgb(png)
     assert rgb.shape[:2] == (360, 1050)                   # 10.5 x 3.6 in at 100 dpi: one row
-    boxes = _axes_boxes(rgb)
+    boxes = axes_boxes(rgb)
     assert len(boxes) == 3 and len({b[0] for b in boxes}) == 1   # the section before and after, the trajectory
