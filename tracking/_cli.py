@@ -37,6 +37,9 @@ def _track(args) -> int:
     print(f"{s['n_positions']} positions of {s['n_particles']} beads over {len(seq)} taps; {s['n_jumps']} jumps"
           + (f" ({s['empty_catalogue_reason']})" if s["empty_catalogue_reason"] else ""))
     print(f"wrote {res.out}/positions.parquet, jumps.parquet, run.json")
+    if s.get("compile_seconds", 0) >= 0.5:
+        print(f"{s['compile_seconds']:.0f} s of the {s['seconds']:.0f} s went to compiling numba kernels; they are "
+              "cached now, and later runs skip it")
     return 0
 
 

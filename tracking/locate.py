@@ -127,7 +127,8 @@ def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(Non
     k0 = np.maximum(np.floor((c[pick].min(0) - reach - np.asarray(origin_um)) / np.asarray(voxel_um)).astype(int), 0)
     k1 = np.minimum(np.ceil((c[pick].max(0) + reach - np.asarray(origin_um)) / np.asarray(voxel_um)).astype(int) + 1,
                     image.shape)
-    image = np.ascontiguousarray(image[k0[0]:k1[0], k0[1]:k1[1], k0[2]:k1[2]], np.float64)
+    # the crop keeps the stack's dtype: refine_stack's kernel is then compiled for the one dtype of the scene
+    image = np.ascontiguousarray(image[k0[0]:k1[0], k0[1]:k1[1], k0[2]:k1[2]])
     crop = Geometry(voxel_um, tuple(np.asarray(origin_um) + k0 * np.asarray(voxel_um)))
     clo, chi = crop.bounds(image.shape)
     near = np.all((c + r[:, None] > clo - reach) & (c - r[:, None] < chi + reach), axis=1)

@@ -258,11 +258,14 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         pd.DataFrame(columns=["tap"] + BEAD_COLUMNS)
     shifts = pd.DataFrame([{k: s[k] for k in ("tap", "shift_z_um", "shift_y_um", "shift_x_um")} for s in stats])
     wall = (stats[0].get("scene") or {}).get("container") if stats else None
-    positions = _positions(beads, seq, diameter, config, shifts, wall)
-    jumps, reason = catalogue_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
-                               jump_min_D=config.jump_min_D, layer_D=config.layer_D,
-                               cage_min_change=config.cage_min_change) if len(positions) else \
-        (pd.DataFrame(columns=JUMP_COLUMNS), "no beads found")
+    from tapjump.compiletime import compile_timer
+
+    with compile_timer() as ct_link:
+        positions = _positions(beads, seq, diameter, config, shifts, wall)
+        jumps, reason = catalogue_jumps(positions, diameter_um=diameter, jump_ratio=config.jump_ratio,
+                                   jump_min_D=config.jump_min_D, layer_D=config.layer_D,
+                                   cage_min_change=config.cage_min_change) if len(positions) else \
+            (pd.DataFrame(columns=JUMP_COLUMNS), "no beads found")
     warm = [s for s in stats if s["mode"] == "warm"]
     scene = stats[0]["scene"] if stats else {}
     run = {
@@ -283,7 +286,10 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
                     if len(positions) else 0, "n_jumps": int(len(jumps)), "empty_catalogue_reason": reason,
                     "warm_taps": len(warm), "mean_skipped_fraction_warm": float(np.mean([s["skipped_fraction"]
                                                                                         for s in warm])) if warm else 0.0,
-                    "seconds": time.perf_counter() - t_start},
+                    "seconds": time.perf_counter() - t_start,
+                    # numba compilation (0 once the kernels are cached): taps (in whichever process ran them)
+                    # and linking
+                    "compile_seconds": float(sum(s.get("compile_seconds", 0.0) for s in stats) + ct_link.seconds)},
         "jump_threshold_D": JUMP_D,
         "notes": list(seq.meta.notes),
         "diagnoses": _diagnoses(seq, stats),
@@ -320,6 +326,14 @@ class _BlockRunner:
         self.scene_ready = False
 
     def step(self, i):
+        """Track image ``i`` (or read it back when finished); its record gains ``compile_seconds``."""
+        from tapjump.compiletime import compile_timer
+
+        with compile_timer() as ct:
+            info = self._step(i)
+        return {**info, "compile_seconds": ct.seconds}
+
+    def _step(self, i):
         seq = self.seq
         tap = int(seq.taps[i])
         part = _part_path(self.parts, tap)

@@ -389,8 +389,10 @@ def refine_stack(image, centres_um, radii_um, geometry: Geometry, *, n_sweeps: i
         raise ValueError(f"refine_stack needs a real-valued image, not {img.dtype}")
     if img.dtype not in (np.uint8, np.uint16, np.float32, np.float64):  # the kernels are compiled for these
         img = img.astype(np.float64)
-    centres = np.ascontiguousarray(np.asarray(centres_um, np.float64).reshape(-1, 3))
-    radii = np.ascontiguousarray(np.asarray(radii_um, np.float64).reshape(-1))
+    # fresh C-ordered, writeable float64 copies: one kernel signature whatever the caller passed (a read-only
+    # or Fortran-ordered array would make numba compile fit_beads again, ~10 s each)
+    centres = np.array(np.asarray(centres_um, np.float64).reshape(-1, 3), order="C")
+    radii = np.array(np.asarray(radii_um, np.float64).reshape(-1), order="C")
     n = len(centres)
     origin = np.asarray(geometry.origin_um, np.float64)
     voxel = np.asarray(geometry.voxel_um, np.float64)
@@ -402,7 +404,8 @@ def refine_stack(image, centres_um, radii_um, geometry: Geometry, *, n_sweeps: i
         pad_z, pad_xy = (float(v) for v in np.broadcast_to(np.asarray(roi_pad_um, float), (2,)))
     pad = max(pad_z, pad_xy)
     r_cap = -1.0 if max_radius_um is None else float(max_radius_um)
-    lv = _initial_levels(img, centres, radii, origin, voxel) if levels is None else np.array(levels, np.float64)
+    lv = (_initial_levels(img, centres, radii, origin, voxel) if levels is None
+          else np.array(levels, np.float64, order="C"))
     act = np.ones(n, np.bool_) if active is None else np.ascontiguousarray(active, np.bool_)
     p = np.empty((n, K.NPAR))
     p[:, :3], p[:, 3], p[:, 4:] = centres, radii, lv   # beads never fitted keep their input

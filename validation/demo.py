@@ -108,14 +108,22 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
     Returns
     -------
     (ValidationResult, dict)
-        The scored tracking and the stage times in seconds.
+        The scored tracking and the stage times in seconds, with the part of
+        them numba spent compiling (0 once its cache holds the kernels).
     """
+    from tapjump.compiletime import compile_timer
+
+    with compile_timer() as ct:
+        res, seconds = _run_demo(config, out, progress=progress, quiet=quiet)
+    seconds["numba compilation (within the above)"] = ct.seconds
+    return res, seconds
+
+
+def _run_demo(config, out, *, progress: bool, quiet: bool):
     from tapjump.files import atomic_write_text
+    from tapjump.outputs import claim_workspace
     from tapjump.simulation import SimConfig, simulate
     from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
-
-
-    from tapjump.outputs import claim_workspace
 
     config = config or DemoConfig()
     out = Path(out)

@@ -88,6 +88,8 @@ def test_track_finds_links_and_catalogues_the_jump(tmp_path, fast):
     assert run["summary"]["n_jumps"] == 1 and run["summary"]["empty_catalogue_reason"] == ""
     assert [t["mode"] for t in run["taps"]] == ["cold", "warm", "warm", "warm"]
     assert run["input"]["hashes"] and run["units"]["length"] == "um"
+    compiled = [t["compile_seconds"] for t in run["taps"]]      # 0 where the kernels came from numba's cache
+    assert all(c >= 0 for c in compiled) and run["summary"]["compile_seconds"] >= sum(compiled)
     for name in ("positions.parquet", "jumps.parquet", "positions.csv", "jumps.csv"):
         assert (tmp_path / "out" / name).is_file()
 

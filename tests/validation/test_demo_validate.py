@@ -130,6 +130,7 @@ def test_demo_runs_end_to_end_and_finds_its_jump(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path / "demo"), "-q"]) == 0
     printed = capsys.readouterr().out
     assert "tapjump demo: tracker against ground truth" in printed and "jump catalogue:" in printed
+    assert "numba compilation (within the above) " in printed.split("time (s): ")[1].splitlines()[0]
     table = pd.read_csv(tmp_path / "demo" / "track" / "score.csv").set_index("metric")["value"]
     assert table["recall"] >= 0.98 and table["precision"] >= 0.98
     assert table["jumps_true"] >= 1 and table["jump_recall"] == 1.0 and table["jumps_false"] == 0
