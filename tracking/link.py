@@ -91,7 +91,8 @@ def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None,
     Returns
     -------
     ndarray
-        Shift in micrometres per axis.
+        Shift in micrometres per axis (zero where the correlation has no
+        peak: blank or constant images).
     """
     from scipy import fft
 
@@ -115,6 +116,9 @@ def register_shift(prev_norm, norm, voxel_um, max_shift_um: float | None = None,
     # the search box around zero shift (indices wrap: negative shifts sit at the end of each axis)
     idx = np.ix_(*[np.arange(-int(m), int(m) + 1) % int(s) for m, s in zip(lim, n)])
     box = corr[idx]
+    # the cross-power spectrum has modulus <= 1, so the correlation lies in [-1, 1]: an absolute tolerance
+    if not np.isfinite(box).all() or box.max() - box.min() <= 1e-9:
+        return np.zeros(a.ndim)   # blank or constant images: no peak, so no measurable shift
     k = np.array(np.unravel_index(int(np.argmax(box)), box.shape))
     shift = (k - lim).astype(float)
     for ax in range(a.ndim):            # sub-voxel: parabola through the peak and its neighbours

@@ -21,6 +21,7 @@ import numpy as np
 import pandas as pd
 
 from tapjump.conventions import AMBIGUOUS_D, JUMP_D
+from tapjump.errors import ParameterError
 
 from .crb import crb_centre
 from .isbi import isbi_scores
@@ -132,12 +133,18 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     positions = positions.reset_index(drop=True)
     section = "h_um" in positions.columns and "above" in truth.columns
     cols = ("x_um", "y_um") if section else ("x_um", "y_um", "z_um")
+    bad = ~np.isfinite(truth[list(cols)].to_numpy(float)).all(axis=1)
+    if bad.any():
+        raise ParameterError(f"truth: {int(bad.sum())} rows with a non-finite {'/'.join(cols)} (the first at tap "
+                             f"{int(truth['tap'].to_numpy()[bad][0])}); a truth table needs every centre; drop or fix those rows")
+    # a found row without a finite centre is no detection: neither matched nor false (as in the ISBI tables)
+    finite_found = np.isfinite(positions[list(cols)].to_numpy(float)).all(axis=1)
     rows = []
     scored_truth = truth["visible"] >= 0.5
     tp = fn = fp = 0
     unscored_found = []   # index labels of found rows matched to truth beads that are not scored
     for tap, tr in truth.groupby("tap"):
-        fo = positions[positions["tap"] == tap]
+        fo = positions[(positions["tap"] == tap).to_numpy() & finite_found]
         fi, ti = match_tap(fo, tr, 0.5 * R, cols)
         matched_t = np.zeros(len(tr), bool)
         matched_t[ti] = True

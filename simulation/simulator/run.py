@@ -283,16 +283,19 @@ def _loop(cfg: SimConfig, state: State, w: _Writer, progress: bool) -> None:
         old = signal.signal(signal.SIGTERM, _on_term)
     except ValueError:  # not the main thread (dask worker)
         old = None
-    njumps = int(sum(r.get("jumps_025", 0) for r in w.rows))
+    # the progress bar counts the jumps of the 0.25 D column, or of the first threshold when 0.25 D is not one
+    thr = [round(t * 100) for t in cfg.jump_thresholds_D]
+    jkey = "jumps_025" if 25 in thr else f"jumps_{thr[0]:03d}"
+    njumps = int(sum(r.get(jkey, 0) for r in w.rows))
     bar = tqdm(total=cfg.taps, initial=state.tap, unit="tap", disable=not progress,
                dynamic_ncols=True, desc="simulate")
     try:
         while state.tap < cfg.taps:
             res = do_tap(cfg, state)
             w.add(state, res.row, res.jumps)
-            njumps += res.row["jumps_025"]
+            njumps += res.row[jkey]
             bar.update(1)
-            bar.set_postfix(phi=f"{res.row['phi_bulk']:.4f}", jumps=njumps, refresh=False)
+            bar.set_postfix(phi=f"{res.row['phi_bulk']:.4f}", **{jkey: njumps}, refresh=False)
             if state.tap % cfg.checkpoint_every == 0:
                 w.flush(state)
     except (KeyboardInterrupt, _Terminate):

@@ -160,6 +160,15 @@ class SimConfig(Config):
             raise ParameterError(f"inhibit_layer = {self.inhibit_layer}: the layer thickness must be > 0 R")
         if not (0 < self.inhibit_p_at_R < 1):
             raise ParameterError(f"inhibit_p_at_R = {self.inhibit_p_at_R}: must be in (0, 1)")
+        for name in ("floor_exclusion", "surface_exclusion"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v) and v >= 0):
+                raise ParameterError(f"{name} = {v!r}: the bulk slab's margin must be a finite number >= 0 R "
+                                     f"(default {getattr(SimConfig, name)})")
+        thr = tuple(self.jump_thresholds_D)
+        if not thr or not all(isinstance(t, (int, float, np.integer, np.floating)) and math.isfinite(t)
+                              and 0 < t <= 1 for t in thr):
+            raise ParameterError(f"jump_thresholds_D = {thr!r}: give thresholds in (0, 1] D")
 
     @classmethod
     def _upgrade(cls, kw: dict) -> dict:
@@ -182,7 +191,7 @@ def _min_cell(cfg: SimConfig) -> float:
 
 
 def cell_columns(cfg: SimConfig) -> int:
-    """Cell columns per box side: the most with side >= 2 + 5 s (1 + noise) R."""
+    """Cell columns per box side: the most with side >= 2 + 5 s (1 + noise) R + 1e-6 R (a margin for rounding)."""
     return int(cfg.box / _min_cell(cfg))
 
 
@@ -249,8 +258,10 @@ def inhibition_thresholds(cfg: SimConfig, state: State) -> np.ndarray:
 
     d*_i = 2<d>_k - delta_k ln u_i, delta_k = (1 - 2<d>_k) / ln(1 / p_R) with
     <d>_k the previous tap's mean displacement of sphere i's layer k (0 for the
-    first tap and for layers that were empty), u_i uniform from the run's
-    counter-based generator (stream 3, tap, sphere).  ``inf`` where 2<d> >= R.
+    first tap and for layers above the previous tap's highest one; a layer left
+    empty below it takes the previous tap's mean over all spheres), u_i uniform
+    from the run's counter-based generator (stream 3, tap, sphere).  ``inf``
+    where 2<d> >= R.
     """
     n = state.pos.shape[0]
     k = _layers(state.pos[:, 2], cfg.inhibit_layer)

@@ -213,13 +213,15 @@ def test_register_shift_bounded_search_stops_at_the_bound():
 
 def test_register_shift_of_featureless_images_and_axes():
     """No structure along z (the same slice four times): y and x are still found, without a floating-point error
-    (the correlation is flat along z); two blank images give a finite answer."""
+    (the correlation is flat along z); blank or constant images have no peak and give no shift."""
     rng = np.random.default_rng(4)
     a = np.repeat(rng.normal(size=(1, 27, 25)), 4, axis=0)
     got = register_shift(a, _fourier_shift(a, (0.0, 0.2, -0.4)), VOX3) / np.array(VOX3)
     np.testing.assert_allclose(got[1:], [_parabola_estimate(0.2, 27), _parabola_estimate(-0.4, 25)], atol=1e-5)
     assert np.isfinite(got[0]) and got[0] == round(got[0])
-    assert np.all(np.isfinite(register_shift(np.zeros((9, 27, 25)), np.zeros((9, 27, 25)), VOX3)))
+    assert register_shift(np.zeros((9, 27, 25)), np.zeros((9, 27, 25)), VOX3).tolist() == [0.0, 0.0, 0.0]
+    flat = np.full((9, 27, 25), 0.7)
+    assert register_shift(flat, flat, VOX3, max_shift_um=100.0).tolist() == [0.0, 0.0, 0.0]
 
 
 def test_register_shift_refuses_mismatched_images_or_spectra():

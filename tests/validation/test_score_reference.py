@@ -156,6 +156,21 @@ def test_nullable_float_coordinates_score_the_same():
     pd.testing.assert_frame_equal(a, b)
 
 
+def test_a_found_row_without_a_centre_is_no_detection_and_truth_needs_every_centre():
+    from tapjump.errors import ParameterError
+
+    truth, found = _hand_tables()
+    a = score(found, truth, diameter_um=D, voxel_um=VOX, origin_um=ORG)
+    extra = pd.DataFrame({"tap": [2], "particle": [777], "x_um": [0.0], "y_um": [500.0], "z_um": [np.nan]})
+    b = score(pd.concat([found, extra], ignore_index=True), truth, diameter_um=D, voxel_um=VOX, origin_um=ORG)
+    for name in ("recall", "precision", "f1", "rmse_x", "rmse_z", "isbi_alpha", "isbi_beta"):
+        assert _val(b, name) == _val(a, name), name       # a NaN row at a tap with truth: neither hit nor false
+    t = truth.copy()
+    t.loc[t.index[-1], "x_um"] = np.inf
+    with pytest.raises(ParameterError, match=r"truth: 1 rows with a non-finite x_um/y_um/z_um \(the first at tap 9\)"):
+        score(found, t, diameter_um=D, voxel_um=VOX, origin_um=ORG)
+
+
 # ---- the gate and the matching ------------------------------------------------------------------------
 
 def _one_tap_truth(xs, visible=1.0):

@@ -184,3 +184,12 @@ def test_jumps_by_region_uses_the_previous_taps_surface_and_slab():
     # tap 3: one near the floor; the upward move and the 0.2 D move are no jumps
     assert t.loc["3-3", ["near floor", "all"]].tolist() == [1, 1]
     assert t.loc["all", "all"] == 5
+
+
+def test_a_run_without_the_quarter_diameter_threshold_counts_its_own(tmp_path):
+    """jump_thresholds_D without 0.25 D: phi.csv carries the columns asked for, and the run finishes."""
+    cfg = SimConfig(n=64, box=8.0, taps=3, seed=2, jump_thresholds_D=(0.2, 0.35))
+    simulate(cfg, tmp_path / "run", progress=True)
+    phi = pd.read_csv(tmp_path / "run" / "phi.csv")
+    assert {"jumps_020", "jumps_035"} <= set(phi.columns) and "jumps_025" not in phi.columns
+    assert phi["tap"].tolist() == [0, 1, 2, 3]

@@ -80,7 +80,8 @@ def _keys_in_order(thresholds):
 GOOD = [dict(n=1, box=8.0), dict(n=np.int64(64), box=8.0), dict(taps=0), dict(eps=0.0), dict(step=0.1),
         dict(noise=0.0), dict(noise=2.0, box=8.0), dict(roll="proportional"), dict(box=8.0),
         dict(gas_phi=0.3), dict(skin=0.0), dict(max_sweeps=1), dict(save_every=1, checkpoint_every=1),
-        dict(inhibit_layer=0.5), dict(inhibit_p_at_R=0.999)]
+        dict(inhibit_layer=0.5), dict(inhibit_p_at_R=0.999), dict(floor_exclusion=0.0, surface_exclusion=0.0),
+        dict(jump_thresholds_D=(0.35, 0.25, 0.2, 1.0))]
 
 BAD = [
     (dict(n=2.0), "n = 2.0"), (dict(n=0), "n = 0"), (dict(taps=-1), "taps = -1"),
@@ -98,6 +99,10 @@ BAD = [
     (dict(checkpoint_every=0), "checkpoint_every"), (dict(inhibit_layer=0.0), "inhibit_layer"),
     (dict(inhibit_layer=float("nan")), "inhibit_layer"), (dict(inhibit_p_at_R=0.0), "inhibit_p_at_R"),
     (dict(inhibit_p_at_R=1.0), "inhibit_p_at_R"), (dict(inhibit_p_at_R=1.5), "inhibit_p_at_R"),
+    (dict(floor_exclusion=-1e-9), "floor_exclusion"), (dict(surface_exclusion=float("nan")), "surface_exclusion"),
+    (dict(floor_exclusion="4"), "floor_exclusion"),
+    (dict(jump_thresholds_D=(0.2, 0.25, 0.35, 0.0)), r"in \(0, 1\] D"),
+    (dict(jump_thresholds_D=(0.2, 0.25, 0.35, 1.5)), "jump_thresholds_D"), (dict(jump_thresholds_D=()), "jump_thr"),
 ]
 
 
