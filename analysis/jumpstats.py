@@ -16,7 +16,8 @@ from tapjump.conventions import AMBIGUOUS_D, CATALOGUE_CORE_COLUMNS, JUMP_D
 
 from .vanhove import displacements
 
-__all__ = ["threshold_jumps", "per_tap", "summary", "length_direction", "rate_vs_gamma", "CATALOGUE_COLUMNS"]
+__all__ = ["threshold_jumps", "per_tap", "summary", "length_direction", "rate_vs_gamma", "by_definition",
+           "CATALOGUE_COLUMNS"]
 
 CATALOGUE_COLUMNS = CATALOGUE_CORE_COLUMNS
 
@@ -48,6 +49,38 @@ def threshold_jumps(positions: pd.DataFrame, *, diameter_um: float, jump_D: floa
     jumps = d[d["d_D"] >= jump_D][CATALOGUE_COLUMNS].sort_values("d_D", ascending=False).reset_index(drop=True)
     amb = d[(d["d_D"] >= ambiguous_D) & (d["d_D"] < jump_D)][CATALOGUE_COLUMNS].reset_index(drop=True)
     return jumps, amb
+
+
+def by_definition(disp: pd.DataFrame, *, diameter_um: float, early_taps: int = 250) -> pd.DataFrame:
+    """The jump count under each definition of :mod:`tapjump.jumpdefs` that images can measure.
+
+    Images show no free surface, so only the definitions without a region
+    (size and direction) are counted; the region ones of the simulator are
+    left out.
+
+    Parameters
+    ----------
+    disp : pandas.DataFrame
+        Raw per-tap displacements (:func:`tapjump.analysis.vanhove.displacements`):
+        ``tap, d_D, dz_um``.
+    diameter_um : float
+        Bead diameter D, µm.
+    early_taps : int
+        "The beginning": taps 1 .. ``early_taps``.
+
+    Returns
+    -------
+    pandas.DataFrame
+        ``definition, size, direction, region, region_bounds, count, early,
+        early_share, paper`` (see :func:`tapjump.jumpdefs.definitions_table`).
+    """
+    from tapjump.jumpdefs import DEFINITIONS, classify, count_per_tap, definitions_table
+
+    defs = tuple(d for d in DEFINITIONS if d.region == "any")
+    j = pd.DataFrame({"tap": disp["tap"].to_numpy(int), "d_D": disp["d_D"].to_numpy(float),
+                      "dz_D": disp["dz_um"].to_numpy(float) / float(diameter_um)})
+    T = int(j["tap"].max()) if len(j) else 0
+    return definitions_table(count_per_tap(classify(j, None, defs), T, defs), int(early_taps), defs)
 
 
 def per_tap(catalogue: pd.DataFrame, disp: pd.DataFrame) -> pd.DataFrame:

@@ -199,6 +199,7 @@ def compute(exp: Experiment, config: AnalysisConfig | None = None, *, taplog=Non
         notes.append(f"the sequence does not cover taps 1..{cfg.early_taps}: the fraction of jumps in the first "
                      f"{cfg.early_taps} taps is over the taps it has ({int(per['tap'].min()) if len(per) else '-'}"
                      f"..{int(per['tap'].max()) if len(per) else '-'})")
+    t["jump_definitions"] = jumpstats.by_definition(dr, diameter_um=D, early_taps=cfg.early_taps)
     lengths, dirs = jumpstats.length_direction(cat)
     t["jump_lengths"], t["jump_directions"] = lengths, dirs
     gam, gsrc = _gamma(exp, taplog, taps)
@@ -328,6 +329,11 @@ def _report(exp: Experiment, cfg: AnalysisConfig, t: dict, s: dict, notes: list,
           f"- mean length {js['mean_d_D']:.3f} D, downward: "
           + ("–" if js["downward_fraction"] is None else f"{100 * js['downward_fraction']:.0f}%")
           if js["n_jumps"] else "- no jump", ""]
+    jd = t["jump_definitions"]
+    if len(jd):
+        L += [f"Every definition of a jump that images can measure (tapjump.jumpdefs; the simulator's region "
+              f"definitions need a free surface the images do not show); early: taps 1-{cfg.early_taps}:", "",
+              _md_table(jd, ["size", "direction", "count", "early", "early_share"]), ""]
     if s["jump_gamma_note"]:
         g = s["jump_gamma_note"]
         L += [f"Rate against Γ from {g['source']}: {g['n_excluded']} taps under lift-off (Γ <= {g['lift_off_gamma']:g})"

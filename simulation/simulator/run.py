@@ -406,6 +406,11 @@ class Run:
         else ``bulk``; ``top layer`` counts the surface jumps within ``top_R`` of
         ``h_surface_R``.  Columns: ``taps`` (a-b), the four regions, ``top layer``,
         ``all``; a last row ``all`` sums the whole run.
+
+        See Also
+        --------
+        jumps_by_definition : the counts under every definition of a jump (size,
+            direction, region), the paper's reading among them.
         """
         j = self.jumps
         j = j[(j["d_D"] >= threshold_D) & (j["dz_D"] < 0)]
@@ -426,6 +431,32 @@ class Run:
             row["all"] = int(m.sum())
             rows.append(row)
         return pd.DataFrame(rows)
+
+    def jumps_by_definition(self, early_taps: int = 250, definitions=None) -> pd.DataFrame:
+        """The run's jump count under each definition of :mod:`tapjump.jumpdefs`, in the paper's terms.
+
+        Parameters
+        ----------
+        early_taps : int
+            The paper's "beginning" (taps 1 .. 250).
+        definitions : sequence of JumpDefinition, optional
+            Default :data:`tapjump.jumpdefs.DEFINITIONS` (the paper's reading
+            :data:`~tapjump.jumpdefs.PAPER_JUMP` last).
+
+        Returns
+        -------
+        DataFrame
+            One row per definition: ``definition, size, direction, region,
+            region_bounds, count, early, early_share, paper``; regions are read
+            from the pre-tap centre against the previous tap's ``bulk_lo_R`` and
+            ``bulk_hi_R`` in ``phi.csv``.
+        """
+        from tapjump.jumpdefs import DEFINITIONS, classify, count_per_tap, definitions_table
+
+        defs = DEFINITIONS if definitions is None else tuple(definitions)
+        T = int(self.phi["tap"].max())
+        flagged = classify(self.jumps, self.phi, defs)
+        return definitions_table(count_per_tap(flagged, T, defs), int(early_taps), defs)
 
     def frame_of_tap(self, tap: int) -> int:
         """Index of the frame holding the packing after ``tap``."""

@@ -128,6 +128,23 @@ def test_threshold_jumps_counts_planted_jumps_and_reports_ambiguous():
     assert lengths["count"].sum() == 2 and dirs["count"].iloc[0] == 1 and dirs["count"].sum() == 2
 
 
+def test_jump_definitions_count_falls_rolls_and_rises_apart():
+    xyz = random_walk(n=300, taps=10, sigma_um=1.0, seed=5)
+    xyz[4:, 7, 2] -= 0.4 * D          # a fall of 0.4 D at tap 4
+    xyz[6:, 9, 0] += 0.3 * D          # a roll: 0.3 D sideways, 0.1 D down, at tap 6
+    xyz[6:, 9, 2] -= 0.1 * D
+    xyz[7:, 12, 2] += 0.5 * D         # 0.5 D upwards at tap 7: no definition takes it
+    xyz[8:, 13, 1] += 0.5 * D         # 0.5 D sideways, 0.3 D down at tap 8
+    xyz[8:, 13, 2] -= 0.3 * D
+    disp = vanhove.displacements(table(xyz), diameter_um=D)
+    t = jumpstats.by_definition(disp, diameter_um=D, early_taps=5).set_index("definition")
+    assert set(t["region"]) == {"any"}                              # images give no free surface
+    assert t.loc["d025", "count"] == 3 and t.loc["d025", "early"] == 1
+    assert t.loc["d045", "count"] == 1                              # only the 0.58 D one
+    assert t.loc["d025_down", "count"] == 1                         # only the fall
+    assert t.loc["d025", "early_share"] == pytest.approx(1 / 3)
+
+
 def test_rate_against_gamma_excludes_taps_under_lift_off():
     per = pd.DataFrame({"tap": np.arange(1, 9), "n_beads": 100, "n_jumps": [0, 5, 1, 2, 0, 4, 6, 0]})
     gamma = pd.DataFrame({"tap": np.arange(1, 9), "gamma": [0.8, 2.0, 2.1, 4.0, 0.9, 4.1, 6.0, 6.1]})

@@ -139,8 +139,13 @@ def test_analyze_writes_every_table_figure_and_the_report(tracked):
     out = res.out
     assert out == tracked / "trk" / "analysis"
     for name in ("msd", "msd_fits", "vanhove", "vanhove_fits", "jumps", "jumps_per_tap", "voronoi_cells", "phi_tap",
-                 "cage_tap", "trajectories", "displacements"):
+                 "cage_tap", "trajectories", "displacements", "jump_definitions"):
         assert (out / f"{name}.parquet").is_file() and (out / f"{name}.csv").is_file()
+    defs = pd.read_parquet(out / "jump_definitions.parquet").set_index("definition")
+    raw = res.tables["displacements"]
+    raw = raw[raw["drift"] == "raw"]
+    assert defs.loc["d025", "count"] == int(((raw["d_D"] >= 0.25) & (raw["dz_um"] < 0)).sum())
+    assert "| size | direction | count | early | early_share |" in (out / "report.md").read_text()
     for png in ("msd.png", "vanhove.png", "jumps.png", "voronoi.png", "gallery/contact_sheet.png"):
         assert (out / png).stat().st_size > 10_000
     gal = pd.read_parquet(out / "gallery.parquet")
