@@ -44,7 +44,7 @@ def fit_alpha(phi: np.ndarray, mean_disp: np.ndarray) -> float:
 
 
 def random_walk(phi: np.ndarray, alpha: float, *, walkers: int = 4096, seed: int = 0,
-                phi_max: float | None = None, return_paths: bool = False):
+                phi_max: float | None = None, return_paths: bool = False, lateral: bool = False):
     """Run the modified random walk.
 
     Parameters
@@ -61,12 +61,23 @@ def random_walk(phi: np.ndarray, alpha: float, *, walkers: int = 4096, seed: int
         Default: mean of Phi over the last 1% of taps (at least one).
     return_paths : bool
         Also return the positions (T + 1, walkers, 3).
+    lateral : bool
+        Also return the lateral MSD <(x(t) - x(0))^2 + (y(t) - y(0))^2>.
 
     Returns
     -------
     msd : ndarray, shape (T + 1,), D^2
         <|r(t) - r(0)|^2> over walkers.
+    msd_lateral : ndarray, shape (T + 1,), D^2, optional
+        With ``lateral``.
     paths : ndarray, optional
+        With ``return_paths`` (last).
+
+    Notes
+    -----
+    The walk is linear in alpha: the same seed with alpha' gives paths scaled
+    by alpha'/alpha, so one walk with alpha = 1 serves every alpha (MSD times
+    alpha^2).
     """
     phi = np.asarray(phi, dtype=float)
     if phi.ndim != 1 or phi.size < 2:
@@ -85,6 +96,7 @@ def random_walk(phi: np.ndarray, alpha: float, *, walkers: int = 4096, seed: int
     pol = np.arccos(rng.uniform(-1.0, 1.0, walkers))
     r = np.zeros((walkers, 3))
     msd = np.zeros(T + 1)
+    msd_lat = np.zeros(T + 1)
     paths = np.zeros((T + 1, walkers, 3)) if return_paths else None
     for t in range(1, T + 1):
         var = np.pi * (phi_max - phi[t]) / span if span != 0 else 0.0
@@ -100,9 +112,12 @@ def random_walk(phi: np.ndarray, alpha: float, *, walkers: int = 4096, seed: int
         pol = np.mod(pol, 2.0 * np.pi)
         pol = np.where(pol > np.pi, 2.0 * np.pi - pol, pol)
         msd[t] = np.mean((r ** 2).sum(axis=1))
+        if lateral:
+            msd_lat[t] = np.mean(r[:, 0] ** 2 + r[:, 1] ** 2)
         if return_paths:
             paths[t] = r
-    return (msd, paths) if return_paths else msd
+    out = (msd,) + ((msd_lat,) if lateral else ()) + ((paths,) if return_paths else ())
+    return out if len(out) > 1 else msd
 
 
 def msd_from_run(run, stride: int = 1) -> pd.DataFrame:

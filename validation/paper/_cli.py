@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="small CI version (N 256, 40 taps, 2 seeds; about a minute)")
     p.add_argument("--seeds", type=_positive_int, default=None, help="runs per mode (default 3; --quick 2)")
     p.add_argument("--taps", type=_positive_int, default=None, help="taps per run (default 10000; --quick 40)")
+    p.add_argument("--compaction-seeds", type=_positive_int, default=None,
+                   help="paired runs per mode for the early-compaction table (default 8; --quick 3); seeds beyond "
+                        "--seeds run only the first 1000 taps")
     p.add_argument("--out", default="tapjump-paper", help="report directory (default ./tapjump-paper)")
     p.add_argument("--workers", type=_positive_int, default=None,
                    help="parallel simulations, one per dask worker process (default: CPU cores)")
@@ -48,6 +51,11 @@ def _paper(args) -> int:
         over["render_search_taps"] = min(args.taps, 250 if not args.quick else args.taps)
         over["hist_taps"] = (1, min(args.taps, 250 if not args.quick else args.taps))
         over["trajectory_taps"] = min(args.taps, 100 if not args.quick else args.taps)
+        base = PaperConfig.quick_config() if args.quick else PaperConfig()
+        over["compaction_taps"] = min(args.taps, base.compaction_taps)
+        over["compaction_at"] = tuple(t for t in base.compaction_at if t <= args.taps) or (over["compaction_taps"],)
+    if args.compaction_seeds is not None:
+        over["compaction_seeds"] = args.compaction_seeds
     cfg = PaperConfig.quick_config(**over) if args.quick else PaperConfig(**over)
     report = paper(cfg, args.out, workers=args.workers, progress=not args.no_progress,
                    simulate=not args.report_only, segment=not args.no_segment)

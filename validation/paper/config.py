@@ -59,12 +59,25 @@ class PaperConfig(Config):
         Height of the imaged slab around the jump, in D.
     render_search_taps : int
         The segment's jump is looked for among taps 2 .. this.
+    compaction_seeds : int
+        Paired runs per mode for the early-compaction table: seeds 0 ..
+        ``compaction_seeds`` - 1.  Seeds below ``seeds`` are the full runs (their
+        first ``compaction_taps`` taps); the others run ``compaction_taps`` taps
+        only.  The inhibited run of a seed starts from the same initial
+        packing as its run with jumps.
+    compaction_taps : int
+        Length of the early-compaction runs (paper: the first 1000 taps).
+    compaction_at : tuple of int
+        Taps of the early-compaction table.
+    compaction_window : int
+        Phi "at tap t" is the mean of ``phi_bulk`` over taps t - w + 1 .. t
+        (w clipped to t), which averages the per-tap fluctuation.
     quick : bool
         The small CI version (see :meth:`quick_config`).
     """
 
     _what = "paper parameters"
-    _tuple_fields = ("hist_taps",)
+    _tuple_fields = ("hist_taps", "compaction_at")
 
 
     n: int = 4096
@@ -82,14 +95,19 @@ class PaperConfig(Config):
     render_container_D: float = 7.0
     render_height_D: float = 4.0
     render_search_taps: int = 250
+    compaction_seeds: int = 8
+    compaction_taps: int = 1000
+    compaction_at: tuple = (50, 100, 250, 1000)
+    compaction_window: int = 10
     quick: bool = False
 
     @classmethod
     def quick_config(cls, **overrides) -> "PaperConfig":
-        """The CI-sized version: N = 256 on an 8 R floor (same pile height), 40 taps, 2 seeds."""
+        """The CI-sized version: N = 256 on an 8 R floor (same pile height), 40 taps, 2 seeds (3 of 20 taps paired)."""
         kw = dict(n=256, box=8.0, taps=40, seeds=2, walkers=512, hist_taps=(1, 40), trajectory_taps=40,
                   early_taps=10, render_taps=3, render_container_D=3.5, render_height_D=3.0,
-                  render_search_taps=40, quick=True)
+                  render_search_taps=40, compaction_seeds=3, compaction_taps=20, compaction_at=(5, 10, 20),
+                  compaction_window=3, quick=True)
         kw.update(overrides)
         return cls(**kw)
 
@@ -111,14 +129,34 @@ class PaperConfig(Config):
         for name in ("render_container_D", "render_height_D"):
             if not getattr(self, name) > 0:
                 raise ParameterError(f"{name} = {getattr(self, name)}: must be > 0")
+        if not isinstance(self.compaction_seeds, (int, np.integer)) or self.compaction_seeds < 1:
+            raise ParameterError(f"compaction_seeds = {self.compaction_seeds!r}: need at least 1 paired run; "
+                                 "give e.g. --compaction-seeds 8")
+        if not (1 <= self.compaction_taps <= self.taps):
+            raise ParameterError(f"compaction_taps = {self.compaction_taps}: need 1 <= compaction_taps <= taps = "
+                                 f"{self.taps}")
+        at = tuple(self.compaction_at)
+        if not at or any(not (1 <= int(t) <= self.compaction_taps) for t in at):
+            raise ParameterError(f"compaction_at = {at}: need taps in 1 .. compaction_taps = {self.compaction_taps}")
+        if self.compaction_window < 1:
+            raise ParameterError(f"compaction_window = {self.compaction_window}: must be >= 1 tap")
         for mode in MODES:
             self.sim_config(mode, 0).validate()
+
+    @property
+    def all_seeds(self) -> int:
+        """Seeds simulated per mode: the full runs and the early-compaction runs."""
+        return max(int(self.seeds), int(self.compaction_seeds))
+
+    def run_taps(self, seed: int) -> int:
+        """Taps of run ``seed``: ``taps`` for the full runs, ``compaction_taps`` for the others."""
+        return int(self.taps) if int(seed) < int(self.seeds) else int(self.compaction_taps)
 
     def sim_config(self, mode: str, seed: int):
         """The :class:`~tapjump.simulation.simulator.tap.SimConfig` of run ``mode``, ``seed`` (other parameters: defaults)."""
         if mode not in MODES:
             raise ParameterError(f"mode = {mode!r}: one of {MODES}")
-        return SimConfig(n=int(self.n), box=float(self.box), taps=int(self.taps), eps=float(self.eps),
+        return SimConfig(n=int(self.n), box=float(self.box), taps=self.run_taps(seed), eps=float(self.eps),
                          seed=int(seed), inhibit_jumps=(mode == "inhibit"))
 
 

@@ -24,7 +24,10 @@ from tapjump.files import atomic_path, atomic_write_text
 from tapjump.validation.paper.analysis import analyse_run
 from tapjump.validation.paper.config import MODES, PaperConfig, run_dir, run_status
 from tapjump.validation.paper.segment import render_and_track, tracked_displacements
+from tapjump.validation.paper.readings import (compaction_summary, definitions_summary, fig_definitions,
+                                              fig_msd_readings, msd_summary)
 from tapjump.validation.paper.stats import difference_se, mean_se, verdict
+from tapjump.validation.paper.stats import loglog_slope as _loglog_slope
 
 __all__ = ["build_report", "summarise", "gaussian_fit", "phi_table", "final_phi", "PHI_TABLE_TAPS"]
 
@@ -118,29 +121,11 @@ def gaussian_fit(x: np.ndarray) -> dict:
             "tail3": t3, "tail5": t5, "tail3_gauss": g3, "tail5_gauss": g5, "tail3_ratio": t3 / g3}
 
 
-def _loglog_slope(t: np.ndarray, y: np.ndarray) -> float:
-    ok = (t > 0) & (y > 0)
-    if ok.sum() < 2:
-        return math.nan
-    return float(np.polyfit(np.log(t[ok]), np.log(y[ok]), 1)[0])
-
-
-def _log_taps(T: int, n: int = 40, start: int = 1) -> np.ndarray:
-    return np.unique(np.round(np.logspace(math.log10(start), math.log10(T), n)).astype(int))
-
-
-def _dex(a, b) -> float:
-    """Mean |log10(a / b)| over entries where both are positive."""
-    ok = (a > 0) & (b > 0)
-    return float(np.mean(np.abs(np.log10(a[ok] / b[ok])))) if ok.any() else math.nan
-
-
 def summarise(cfg: PaperConfig, analyses: dict) -> dict:
     """Every number of the report from the per-run analyses ({mode: [analyse_run output, ...]})."""
     T = int(cfg.taps)
     E = min(int(cfg.early_taps), T)
     res: dict = {"T": T, "early_taps": E, "modes": {}}
-    lt = _log_taps(T)
     late_lo = max(1, T // 10)
     for mode in MODES:
         runs = analyses.get(mode, [])
@@ -161,10 +146,6 @@ def summarise(cfg: PaperConfig, analyses: dict) -> dict:
         rise10 = [(np.mean(p[max(1, k10 - k10 // 10):k10 + k10 // 10 + 1]) - p[0]) / (f - p[0])
                   if f != p[0] else math.nan for f, p in zip(fin, P)]
         r["rise_fraction_at_T10"] = mean_se(rise10)
-        w = max(1, E // 10)
-        early = [float(np.mean(p[max(1, E - w):E + w + 1]) - p[0]) for p in P]
-        r["phi_gain_early"] = mean_se(early)  # Phi around tap E minus Phi_0
-        r["phi_gain_early_per_seed"] = early
         J = np.array([a["jumps_025"] for a in runs])
         tot = J[:, 1:].sum(axis=1)
         r["jumps_total"] = mean_se(tot)
@@ -195,27 +176,15 @@ def summarise(cfg: PaperConfig, analyses: dict) -> dict:
         r["disp_last10pct"] = mean_se(M[:, T - k10 + 1:].mean(axis=1))
         r["disp_drop"] = difference_se(M[:, 1:k10 + 1].mean(axis=1), M[:, T - k10 + 1:].mean(axis=1))
         MS = np.array([a["msd"] for a in runs])
-        RW = np.array([a["msd_rw"] for a in runs])
         t = np.arange(T + 1)
         sl = t >= late_lo
         r["msd_exponent_late"] = mean_se([_loglog_slope(t[sl], m[sl]) for m in MS])
-        r["msd_final"] = mean_se(MS[:, -1])
-        r["msd_bulk_final"] = mean_se([a["msd_bulk"][-1] for a in runs])
-        r["alpha_D"] = mean_se([a["alpha_D"] for a in runs])
-        r["rw_dex"] = mean_se([_dex(rw[lt], m[lt]) for rw, m in zip(RW, MS)])
-        ek = lt[lt <= min(100, T)]
-        r["rw_dex_early"] = mean_se([_dex(rw[ek], m[ek]) for rw, m in zip(RW, MS)])
-        r["rw_ratio_early"] = mean_se([float(np.exp(np.mean(np.log(rw[ek] / m[ek])))) for rw, m in zip(RW, MS)])
-        r["rw_ratio_late"] = mean_se([float(np.exp(np.mean(np.log(rw[lt[lt >= late_lo]] / m[lt[lt >= late_lo]]))))
-                                      for rw, m in zip(RW, MS)])
         res["modes"][mode] = r
     both = all(res["modes"][m].get("n", 0) for m in MODES)
     if both:
         a, b = (res["modes"][m] for m in MODES)
         d, s = difference_se(a["phi_final_per_seed"], b["phi_final_per_seed"])
         res["final_phi_diff"] = {"diff": d, "se": s, "verdict": verdict(d, s, +1)}
-        d, s = difference_se(a["phi_gain_early_per_seed"], b["phi_gain_early_per_seed"])
-        res["early_gain_diff"] = {"diff": d, "se": s, "verdict": verdict(d, s, +1)}
         d, s = difference_se(a["jumps_total_per_seed"], b["jumps_total_per_seed"])
         res["jumps_diff"] = {"diff": d, "se": s, "verdict": verdict(d, s, +1)}
     return res
@@ -445,16 +414,21 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
                          f"(dz {b['dz_D']:+.2f} D); its mean displacement on the other taps "
                          f"{_g(hist['bead_other_disp'], 2)} D", "agrees (same kind of event)"))
         jt = J["jumps_total"]
-        rows.append(("About 100 jumps in 10^4 taps for N = 4096", "~100",
-                     f"{_ms(jt, 0)} per run ({T} taps, N = {cfg.n}, >= 0.25 D with dz < 0); per seed "
-                     f"{J['jumps_total_per_seed']}",
-                     "agrees (30-300)" if 30 <= jt[0] <= 300 else
-                     f"disagrees: {jt[0] / 100:.1f}x the paper's count"))
-        jf = J["jumps_early_fraction"]
-        rows.append(("The great majority of jumps happen in the first 250 taps", "text",
-                     f"{_ms(jf, 2)} of the jumps in taps 1-{E}",
-                     "agrees" if math.isfinite(jf[0]) and jf[0] > 0.5 else "disagrees" if math.isfinite(jf[0])
-                     else "cannot tell"))
+        pj = next((d for d in res.get("definitions", []) if d["paper"]), None)
+        if pj is not None and math.isfinite(pj["jumps_count"]):
+            pc = (pj["jumps_count"], pj["jumps_count_se"])
+            rows.append(("About 100 jumps in 10^4 taps for N = 4096 (a jump as the paper describes it)", "~100",
+                         f"{_ms(pc, 0)} per run ({T} taps, N = {cfg.n}; {pj['size']}, {pj['direction']}, start in "
+                         f"the {pj['region']}); per seed {pj['jumps_per_seed']}; the simulator's raw count "
+                         f"(>= 0.25 D, dz < 0, anywhere) {_ms(jt, 0)}",
+                         "agrees (30-300)" if 30 <= pc[0] <= 300 else
+                         f"disagrees: {pc[0] / 100:.2g}x the paper's count"))
+            ps = (pj["jumps_early_share"], pj["jumps_early_share_se"])
+            rows.append(("The great majority of jumps happen in the first 250 taps", "text",
+                         f"{_ms(ps, 2)} of the paper-definition jumps in taps 1-{E} (raw count: "
+                         f"{_ms(J['jumps_early_fraction'], 2)})",
+                         "agrees" if math.isfinite(ps[0]) and ps[0] > 0.5 else "disagrees" if math.isfinite(ps[0])
+                         else "cannot tell"))
         ldf = J["large_down_fraction"]
         rows.append(("Jumps always go in the direction of gravity", "text",
                      f"{_f(ldf, 3)} of the {J['large_total']} per-tap displacements > 0.25 D have dz < 0",
@@ -485,11 +459,20 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
         rows.append(("Inhibition suppresses the jumps", "text",
                      f"{_ms(I['jumps_total'], 0)} per run inhibited vs {_ms(J['jumps_total'], 0)}; difference "
                      f"{_f(d['diff'], 0, d['se'])}", d["verdict"]))
-        d = res["early_gain_diff"]
-        rows.append(("Without jumps Phi increases more slowly at the beginning", "fig. 4",
-                     f"Phi(~tap {E}) - Phi_0: {_ms(J['phi_gain_early'], 4)} with jumps, "
-                     f"{_ms(I['phi_gain_early'], 4)} inhibited; difference {_f(d['diff'], 4, d['se'])}",
-                     d["verdict"]))
+        comp = res.get("compaction", [])
+        if comp:
+            n = comp[0]["n_pairs"]
+            parts = "; ".join(f"tap {c['tap']}: {_f(c['paired_diff'], 4, c['paired_diff_se'])}" for c in comp)
+            vs = [c["verdict"] for c in comp]
+            shown = [c["tap"] for c in comp if c["verdict"] == "agrees"]
+            against = [c["tap"] for c in comp if c["verdict"] == "contradicts"]
+            word = ("agrees at every tap" if len(shown) == len(vs) else
+                    "contradicts" if against and not shown else
+                    f"agrees at taps {shown}, not shown at the others" if shown and not against else
+                    "mixed" if shown else "the data do not show it")
+            rows.append(("Without jumps Phi increases more slowly at the beginning", "fig. 4",
+                         f"Phi(t) - Phi_0 of the bulk, with jumps minus inhibited, paired by initial packing over "
+                         f"{n} seeds: {parts}", word))
         d = res["final_phi_diff"]
         rows.append(("The final packing is less dense without jumps", "fig. 4",
                      f"final Phi {_ms(J['phi_final'], 4)} with jumps, {_ms(I['phi_final'], 4)} inhibited; "
@@ -501,23 +484,25 @@ def _paper_rows(cfg, res, hist, seg) -> list[tuple[str, str, str, str]]:
             rows.append((f"The MSD is subdiffusive ({LABEL[mode]})", "fig. 5",
                          f"log-log slope over taps {max(1, T // 10)}-{T}: {_ms(e, 2)}",
                          "agrees" if math.isfinite(e[0]) and e[0] < 1 else "disagrees"))
-    if I.get("n"):
-        rows.append(("The random walk describes the MSD without jumps", "fig. 5",
-                     f"mean |log10(RW / sim)| over log-spaced taps: {_ms(I['rw_dex'], 3)} dex "
-                     f"(alpha {_ms(I['alpha_D'], 4)} D)",
-                     "agrees (within 0.1 dex = 26%)" if math.isfinite(I["rw_dex"][0]) and I["rw_dex"][0] < 0.1
-                     else "disagrees"))
-    if J.get("n"):
-        extra = ""
-        if I.get("n"):
-            extra = f"; mismatch {_ms(J['rw_dex'], 3)} dex vs {_ms(I['rw_dex'], 3)} dex inhibited"
-        rr = J["rw_ratio_early"]
-        rows.append(("... but fails with jumps: its initial evolution is too slow", "fig. 5 inset",
-                     f"RW / sim MSD over taps 1-{min(100, T)} (geometric mean) {_ms(rr, 2)}{extra}",
-                     verdict(1 - rr[0], rr[1], +1) if math.isfinite(rr[0]) else "cannot tell"))
+    if I.get("n") and J.get("n"):
+        for v in res.get("msd_verdicts", []):
+            rows.append((f"The random walk describes the MSD without jumps and fails with jumps (MSD: {v['words']})",
+                         "fig. 5", f"describes the run without jumps: {v['describes_no_jumps']}; fails the run with "
+                         f"jumps: {v['fails_with_jumps']}",
+                         _rw_verdict(v)))
     rows.append(("The tail deviation is larger in the simulation than in the experiment", "fig. 2",
                  "no experimental data here", "not testable"))
     return rows
+
+
+def _rw_verdict(v: dict) -> str:
+    if v["as_paper"]:
+        return "agrees"
+    if v["describes_no_jumps"].startswith("yes"):
+        return "disagrees: the walk describes the run with jumps too"
+    if v["describes_no_jumps"].startswith("cannot"):
+        return "cannot tell"
+    return "disagrees: the walk does not describe the run without jumps"
 
 
 def _md_table(header, rows) -> str:
@@ -530,9 +515,9 @@ def _md_table(header, rows) -> str:
 def _run_times(cfg, out) -> list[dict]:
     rows = []
     for mode in MODES:
-        for seed in range(cfg.seeds):
+        for seed in range(cfg.all_seeds):
             p = run_dir(out, mode, seed)
-            row = {"run": p.name, "status": "missing", "taps": 0, "wall_h": math.nan}
+            row = {"run": p.name, "status": "missing", "taps": 0, "want": cfg.run_taps(seed), "wall_h": math.nan}
             try:
                 status, tap = run_status(p, cfg.sim_config(mode, seed))
             except Exception as exc:  # a foreign run: reported, not used
@@ -594,6 +579,11 @@ def build_report(cfg: PaperConfig, out, sims: pd.DataFrame, *, progress: bool = 
             missing.append(row)
     timings["analyse_s"] = time.perf_counter() - t0
     res = summarise(cfg, analyses)
+    defs = definitions_summary(cfg, analyses)
+    msd_rows, msd_verdicts = msd_summary(cfg, analyses)
+    comp, comp_info = compaction_summary(cfg, out)
+    res.update(definitions=defs.to_dict("records"), msd_readings=msd_rows.to_dict("records"),
+               msd_verdicts=msd_verdicts, compaction=comp.to_dict("records"), compaction_info=comp_info)
     # histogram and trajectory: the first finished run with jumps
     hist: dict = {}
     jr = analyses["jumps"][0] if analyses["jumps"] else None
@@ -640,11 +630,16 @@ def build_report(cfg: PaperConfig, out, sims: pd.DataFrame, *, progress: bool = 
             fig_trajectory(jr, figs / "trajectory.png")
     fig_jumps(cfg, analyses, figs / "jumps.png")
     fig_msd(cfg, analyses, figs / "msd.png")
+    fig_definitions(cfg, analyses, figs / "jump_definitions.png", _save)
+    fig_msd_readings(cfg, analyses, figs / "msd_readings.png", _save)
     timings["figures_s"] = time.perf_counter() - t0
     # tables and files
     taps = sorted({t for t in PHI_TABLE_TAPS if t <= cfg.taps} | {int(cfg.taps)})
     pt = phi_table(analyses, taps)
     atomic_write_text(out / "phi_table.csv", pt.to_csv(index=False))
+    atomic_write_text(out / "jump_definitions.csv", defs.to_csv(index=False))
+    atomic_write_text(out / "msd_readings.csv", msd_rows.to_csv(index=False))
+    atomic_write_text(out / "compaction.csv", comp.to_csv(index=False))
     rows = _paper_rows(cfg, res, hist, seg)
     results = {"config": cfg.to_dict(), "summary": res, "histogram": hist, "runs": times,
                "segment": None if seg is None else {k: v for k, v in seg.items()
@@ -655,6 +650,75 @@ def build_report(cfg: PaperConfig, out, sims: pd.DataFrame, *, progress: bool = 
     md = _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings, analyses)
     atomic_write_text(out / "report.md", md)
     return out / "report.md"
+
+
+def _markdown_readings(cfg, res) -> list[str]:
+    """The three tables of :mod:`tapjump.validation.paper.readings`: definitions, MSD readings, compaction."""
+    from tapjump.jumpdefs import PAPER_JUMP
+
+    T, E = res["T"], res["early_taps"]
+    L = ["## What a jump is: every definition beside the paper's count\n"]
+    L.append(f"The paper's reading, chosen from its words before its count was looked at: **{PAPER_JUMP.describe()}**. "
+             "A jump is \"the fall of a bead in a hole located under it\", so it goes down and farther down than "
+             "sideways; the paper's Phi is a bulk quantity and the free surface is not a hole under a bead, so it "
+             "starts in the bulk slab; 0.25 D is below both of the paper's examples (0.388 D and 0.48 D). Regions: "
+             "the centre before the tap against that tap's pile (`bulk_lo_R`, `bulk_hi_R` of `phi.csv`): bulk = "
+             "at least 4 R above the floor and 6 R below the free surface, surface = the top 6 R, floor = the "
+             "lowest 4 R. Every definition asks dz < 0. Counts per run, mean +- s.e. over seeds "
+             "(`jump_definitions.csv`); paper: ~100 per 10^4 taps, mainly in the first 250.\n")
+    L.append("![jumps by definition](figures/jump_definitions.png)\n")
+    rows = []
+    for d in res.get("definitions", []):
+        name = f"**{d['size']}; {d['direction']}; {d['region']}** (paper)" if d["paper"] else \
+            f"{d['size']}; {d['direction']}; {d['region']}"
+        rows.append((name, _f(d["jumps_count"], 1, d["jumps_count_se"]), d["jumps_per_seed"],
+                     _f(d["jumps_early_share"], 2, d["jumps_early_share_se"]),
+                     _f(d["inhibit_count"], 1, d["inhibit_count_se"]), d["verdict"]))
+    L.append(_md_table(["definition (size; direction; region)", f"with jumps, per run ({T} taps)", "per seed",
+                        f"share in taps 1-{E}", "inhibited, per run", "beside ~100, mainly early"], rows))
+    L.append("")
+    L.append("## The MSD read five ways, against the random walk (fig. 5)\n")
+    L.append("![msd readings](figures/msd_readings.png)\n")
+    L.append("The PRL's walk: step alpha (1/Phi - 1)^(1/3), polar angle pi - phi(t-1) + eta with variance "
+             f"pi (Phi_max - Phi)/(Phi_max - Phi_0), Phi_max the mean over the last {max(1, round(0.01 * T))} "
+             "taps; alpha matched to the mean per-tap displacement of the same beads (all beads for the first "
+             "reading, the beads starting in the bulk slab for the others); the lateral reading is compared with "
+             "the walk's lateral MSD. Mean +- s.e. over seeds (`msd_readings.csv`). dex: mean |log10(RW / sim)| "
+             f"over 40 log-spaced taps; the walk describes a reading under {0.1} dex.\n")
+    rows = []
+    for r in res.get("msd_readings", []):
+        if not r["n"]:
+            continue
+        rows.append((r["words"], LABEL[r["mode"]], _f(r["msd_final"], 4, r["msd_final_se"]),
+                     _f(r["slope_late"], 2, r["slope_late_se"]), _f(r["alpha_D"], 4, r["alpha_D_se"]),
+                     _f(r["dex"], 2, r["dex_se"]), _g(r["ratio_early"], 3), _g(r["ratio_late"], 3),
+                     _g(r["uncorrelated_ratio"], 3)))
+    L.append(_md_table(["reading", "mode", f"MSD(t = {T}) (D^2)", f"slope t = {max(1, T // 10)}-{T}", "alpha (D)",
+                        "dex", "RW/sim taps 1-100", f"RW/sim taps {max(1, T // 10)}-{T}",
+                        "MSD / uncorrelated steps"], rows))
+    L.append("\nMSD / uncorrelated steps: MSD(T) over the sum of the per-tap mean |dr|^2 over taps 1..T, the MSD a "
+             "walk of uncorrelated steps of the measured size would reach (above 1: successive steps are "
+             "correlated).\n")
+    L.append(_md_table(["reading", "describes the run without jumps?", "fails the run with jumps?", "as the paper"],
+                       [(v["words"], v["describes_no_jumps"], v["fails_with_jumps"], "yes" if v["as_paper"] else "no")
+                        for v in res.get("msd_verdicts", [])]))
+    L.append("")
+    L.append("## Early compaction, paired seeds\n")
+    info = res.get("compaction_info", {})
+    comp = res.get("compaction", [])
+    L.append(f"Phi(t) - Phi_0 of the bulk (Phi at t: mean of `phi_bulk` over taps t - {cfg.compaction_window - 1} .. t), "
+             f"mean +- s.e. over {len(info.get('pairs', []))} seeds per mode ({info.get('pairs', [])}), the first "
+             f"{cfg.compaction_taps} taps of each; the paired difference is taken seed by seed (with jumps minus "
+             f"inhibited, from the same initial packing: "
+             f"{'every pair starts from the same Phi_0' if info.get('same_start') else 'Phi_0 DIFFERS within a pair'})"
+             ". The paper: slower at the beginning without jumps, so a positive difference (`compaction.csv`).\n")
+    if info.get("missing"):
+        L.append(f"Not used (not finished to tap {cfg.compaction_taps}): {', '.join(info['missing'])}.\n")
+    L.append(_md_table(["tap", "pairs", "with jumps", "inhibited", "paired difference", "verdict"],
+                       [(c["tap"], c["n_pairs"], _f(c["jumps"], 4, c["jumps_se"]), _f(c["inhibit"], 4, c["inhibit_se"]),
+                         _f(c["paired_diff"], 4, c["paired_diff_se"]), c["verdict"]) for c in comp]))
+    L.append("")
+    return L
 
 
 def _json_default(o):
@@ -686,7 +750,7 @@ def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings,
     L.append(f"Used: with jumps seeds {used['jumps']}, inhibited seeds {used['inhibit']}.")
     if missing:
         L.append("\n**Missing runs (not used in any number below):** " +
-                 ", ".join(f"{r['run']} ({r['status']}, {r['taps']} of {T} taps)" for r in missing) +
+                 ", ".join(f"{r['run']} ({r['status']}, {r['taps']} of {r['want']} taps)" for r in missing) +
                  ". Rerun the same command to finish them; finished runs are skipped.")
     L.append("")
     L.append("## The paper's statements beside the measured values\n")
@@ -788,20 +852,8 @@ def _markdown(cfg, res, hist, seg, seg_error, pt, rows, times, missing, timings,
         L.append("")
     L.append("## MSD and the random-walk model (fig. 5)\n")
     L.append("![msd](figures/msd.png)\n")
-    mrows = []
-    for m in MODES:
-        M = res["modes"].get(m, {})
-        if M.get("n"):
-            mrows.append((LABEL[m], _ms(M["msd_final"], 4), _ms(M["msd_bulk_final"], 4),
-                          _ms(M["msd_exponent_late"], 3), _ms(M["alpha_D"], 5),
-                          _ms(M["rw_dex"], 3), _ms(M["rw_ratio_early"], 3), _ms(M["rw_ratio_late"], 3)))
-    L.append(_md_table(["mode", f"MSD(t = {T}) (D^2)", "same, bulk beads only",
-                        f"slope t = {max(1, T // 10)}-{T}", "alpha (D)",
-                        "mean abs log10(RW/sim) (dex)", "RW/sim taps 1-100", f"RW/sim taps {max(1, T // 10)}-{T}"],
-                       mrows))
-    L.append("\nThe random walk: `tapjump.simulation.simulator.randomwalk` (4096 walkers in the paper), alpha fitted so that its mean "
-             "step equals the run's mean per-tap displacement, Phi_max the mean over the last 1% of the taps, one "
-             "walk per run (seeded by the run's seed), averaged over seeds.\n")
+    L.append("Every reading of the MSD, with its random-walk fit and verdict, is in the next sections.\n")
+    L.extend(_markdown_readings(cfg, res))
     L.append("## Timings\n")
     L.append(", ".join(f"{k.replace('_s', '')} {v:.0f} s" for k, v in timings.items()) + ".\n")
     return "\n".join(L) + "\n"

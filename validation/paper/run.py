@@ -109,7 +109,9 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
     ----------
     cfg : PaperConfig
     out : path-like
-        Report directory; runs go to ``out/runs/<mode>_seed<k>``.
+        Report directory; runs go to ``out/runs/<mode>_seed<k>``: seeds below
+        ``cfg.seeds`` run ``cfg.taps`` taps, the further early-compaction seeds
+        up to ``cfg.compaction_seeds`` run ``cfg.compaction_taps``.
     workers : int, optional
         Parallel simulations (dask worker processes; default: the CPU cores).
     progress : bool
@@ -129,7 +131,7 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
     (out / "runs").mkdir(parents=True, exist_ok=True)
     rows, todo = [], []
     for mode in MODES:
-        for seed in range(cfg.seeds):
+        for seed in range(cfg.all_seeds):
             sc = cfg.sim_config(mode, seed)
             p = run_dir(out, mode, seed)
             status, tap = run_status(p, sc)  # fails early on a mismatched run
@@ -147,7 +149,7 @@ def run_simulations(cfg: PaperConfig, out, *, workers: int | None = None, progre
         tasks = [dask.delayed(_simulate_task, pure=False)(sc.to_dict(), str(p),
                                                           dask_key_name=f"simulate-{n - 1 - i:04d}-{p.name}")
                  for i, (_, sc, p) in enumerate(todo)]
-        watcher = _TapWatcher([p for _, _, p in todo], total=cfg.taps * len(todo), progress=progress)
+        watcher = _TapWatcher([p for _, _, p in todo], total=sum(sc.taps for _, sc, _ in todo), progress=progress)
         watcher.start()
         try:
             # chunksize 1: dask batches 6 tasks per worker by default, which would run them one after another
@@ -196,7 +198,7 @@ def paper(cfg: PaperConfig, out, *, workers: int | None = None, progress: bool =
     else:
         sims = pd.DataFrame([{"run": run_dir(out, m, s).name, "mode": m, "seed": s,
                               "before": run_status(run_dir(out, m, s), cfg.sim_config(m, s))[0],
-                              "seconds": 0.0, "error": ""} for m in MODES for s in range(cfg.seeds)])
+                              "seconds": 0.0, "error": ""} for m in MODES for s in range(cfg.all_seeds)])
         sims["after"] = sims["before"]
     t_sim = time.perf_counter() - t0
     return build_report(cfg, out, sims, progress=progress, segment=segment,

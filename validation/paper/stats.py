@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-__all__ = ["mean_se", "difference_se", "verdict"]
+__all__ = ["mean_se", "difference_se", "verdict", "log_taps", "dex", "geometric_ratio", "loglog_slope"]
 
 
 def mean_se(values) -> tuple[float, float]:
@@ -55,3 +55,29 @@ def verdict(diff: float, se: float, expected_sign: int) -> str:
     if abs(diff) < 2.0 * se:
         return "the data do not show it"
     return "agrees" if math.copysign(1, diff) == math.copysign(1, expected_sign) else "contradicts"
+
+
+def log_taps(T: int, n: int = 40, start: int = 1) -> np.ndarray:
+    """About ``n`` distinct integer taps spaced evenly in log from ``start`` to ``T``."""
+    return np.unique(np.round(np.logspace(math.log10(start), math.log10(max(T, start)), n)).astype(int))
+
+
+def dex(a, b) -> float:
+    """Mean |log10(a / b)| over the entries where both are positive (NaN if none)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ok = (a > 0) & (b > 0)
+    return float(np.mean(np.abs(np.log10(a[ok] / b[ok])))) if ok.any() else math.nan
+
+
+def geometric_ratio(a, b) -> float:
+    """Geometric mean of a / b over the entries where both are positive (NaN if none)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    ok = (a > 0) & (b > 0)
+    return float(np.exp(np.mean(np.log(a[ok] / b[ok])))) if ok.any() else math.nan
+
+
+def loglog_slope(t, y) -> float:
+    """Least-squares slope of log y against log t over the positive entries (NaN under two)."""
+    t, y = np.asarray(t, float), np.asarray(y, float)
+    ok = (t > 0) & (y > 0)
+    return float(np.polyfit(np.log(t[ok]), np.log(y[ok]), 1)[0]) if ok.sum() >= 2 else math.nan
