@@ -438,8 +438,11 @@ def fit_beads(image, wall_dark, origin, voxel, centres, radii, ab, active, nb_pt
     n = centres.shape[0]
     for k in prange(n):
         if active[k]:
-            _fit_one(image, wall_dark, origin, voxel, k, centres, radii, ab, nb_ptr, nb_idx, sxy, sz, pad_z, pad_xy,
-                     n_iter, free, inner_excl, v0, v1, stride, tol, r_cap, p_out[k], cov_out[k], stats_out[k])
+            # np.int64: the parallel loop's index is unsigned once lowered, and a uint64 k would make numba
+            # compile _fit_one (~20 s) a second time
+            _fit_one(image, wall_dark, origin, voxel, np.int64(k), centres, radii, ab, nb_ptr, nb_idx, sxy, sz,
+                     pad_z, pad_xy, n_iter, free, inner_excl, v0, v1, stride, tol, r_cap, p_out[k], cov_out[k],
+                     stats_out[k])
         else:
             p_out[k, 0] = centres[k, 0]
             p_out[k, 1] = centres[k, 1]

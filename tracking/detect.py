@@ -24,13 +24,18 @@ __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container",
            "bin_factors", "block_mean", "block_normalised"]
 
 
-#: pixel types the numba kernels take as they are; others (float16, bool, ...) are converted to float32 first
-_KERNEL_DTYPES = (np.uint8, np.uint16, np.int16, np.uint32, np.int32, np.float32, np.float64)
+#: pixel types the numba kernels are compiled for: each kernel is compiled once per type it meets, and a
+#: first run pays ~20 s per type for the largest, so every other type is converted (exactly: uint8 and bool
+#: to uint16; to float32, whose 24-bit mantissa holds any camera's counts and far more than its noise)
+_KERNEL_DTYPES = (np.uint16, np.float32)
 
 
 def _kernel_input(a):
+    """``a`` as one of the kernels' pixel types, ``_KERNEL_DTYPES`` (a copy only where it converts)."""
     a = np.asarray(a)
-    return a if a.dtype in _KERNEL_DTYPES else a.astype(np.float32)
+    if a.dtype in _KERNEL_DTYPES:
+        return a
+    return a.astype(np.uint16 if a.dtype in (np.uint8, np.bool_) else np.float32)
 
 
 @dataclass

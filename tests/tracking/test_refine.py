@@ -62,6 +62,30 @@ def test_noiseless_model_image_is_recovered_exactly():
     np.testing.assert_allclose(res.levels[:, 1], 200.0, atol=1e-3)
 
 
+def test_the_fit_kernel_meets_two_pixel_types_and_one_index_type():
+    """uint8 stacks are fitted as the same counts in uint16, float64 ones in float32, so a first run compiles the
+    bead fit (the slowest kernel to compile) for at most two pixel types, each with one signature of its
+    per-bead helper (a signed bead index, whatever the parallel loop lowers its index to)."""
+    from tapjump.tracking import _kernels as K
+
+    rng = np.random.default_rng(3)
+    c = _cluster(rng)[:2]
+    shape, origin = (40, 70, 130), (0.0, 0.0, 0.0)
+    geo = Geometry(VOX, origin, psf_sigma_um=PSF)
+    counts = np.round(_image(c, np.full(2, R), shape, origin, a=20.0, b=200.0, noise=1.0, rng=rng))
+    seed = c + 15.0
+    fits = {dt: refine_stack(counts.astype(dt), seed, np.full(2, 290.0), geo, n_sweeps=2)
+            for dt in (np.uint8, np.uint16, np.float32, np.float64, np.int32)}
+    np.testing.assert_array_equal(fits[np.uint8].centres, fits[np.uint16].centres)
+    np.testing.assert_array_equal(fits[np.float64].centres, fits[np.float32].centres)
+    np.testing.assert_allclose(fits[np.uint16].centres, fits[np.float32].centres, atol=1e-6)
+    np.testing.assert_allclose(fits[np.uint16].centres, c, atol=5.0)
+    assert {str(sig[0].dtype) for sig in K.fit_beads.signatures} <= {"uint16", "float32"}
+    # the helper's signatures are listed where this process compiled it (a fresh clone: CI), not where the
+    # kernels came from numba's cache
+    assert {str(sig[4]) for sig in K._fit_one.signatures} <= {"int64"}
+
+
 def test_noisy_fits_are_unbiased_and_their_sigmas_calibrated():
     """Over repeated noise draws, error / sigma has unit spread and no bias (heteroscedastic noise)."""
     rng = np.random.default_rng(1)
