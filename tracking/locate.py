@@ -35,7 +35,8 @@ from .geometry import Container, Geometry
 from .height import stack_heights
 from .refine import RefineResult, effective_sigmas, fit_grid, image_noise, model_image, refine_stack, wall_darkness
 
-__all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "accuracy_warnings", "BEAD_COLUMNS"]
+__all__ = ["TapResult", "SceneInfo", "locate_stack", "estimate_psf", "psf_limit_warnings", "accuracy_warnings",
+           "BEAD_COLUMNS"]
 
 #: fitted radii are capped at this multiple of R (beyond 1.25 R a fit is no bead, see _plausible)
 _R_CAP = 1.3
@@ -100,6 +101,46 @@ def _table(res, centres, radii, n_slices, lo, hi):
     return df
 
 
+#: The range :func:`estimate_psf` searches for each Gaussian width, in voxels of its axis (z for sigma_z, x for
+#: sigma_xy); a width that ends on a limit is reported by :func:`psf_limit_warnings`.
+PSF_LIMITS_VOXELS = (0.05, 3.0)
+
+
+def psf_limit_warnings(psf_sigma_um, voxel_um) -> list[str]:
+    """Warn (:class:`~tapjump.tracking.config.AccuracyWarning`) where a fitted PSF width ended on a search limit.
+
+    Parameters
+    ----------
+    psf_sigma_um : (float, float)
+        (sigma_z, sigma_xy) from :func:`estimate_psf`, micrometres.
+    voxel_um : (float, float, float)
+        Voxel size (dz, dy, dx), micrometres.
+
+    Returns
+    -------
+    list of str
+        The messages (also issued as warnings): a width on its limit means the
+        Gaussian blur model does not describe the images along that axis.
+    """
+    import warnings
+
+    msgs = []
+    for name, axis, sigma, vox in (("sigma_z", "z", psf_sigma_um[0], voxel_um[0]),
+                                   ("sigma_xy", "x", psf_sigma_um[1], voxel_um[2])):
+        lo, hi = PSF_LIMITS_VOXELS[0] * vox, PSF_LIMITS_VOXELS[1] * vox
+        for bound, word, what in ((hi, "upper", "a blur wider than the model allows, or a z step other than the "
+                                   "nominal one" if axis == "z" else "a blur wider than the model allows"),
+                                  (lo, "lower", "edges sharper than a voxel resolves")):
+            if abs(sigma - bound) <= 1e-3 * bound:
+                msgs.append(f"the fitted PSF width {name} = {sigma:.3g} um ended on its {word} limit "
+                            f"({PSF_LIMITS_VOXELS[1 if word == 'upper' else 0]:g} voxels along {axis}): the Gaussian "
+                            f"blur model does not describe these images along {axis} ({what}); positions and "
+                            f"sigmas along {axis} are less reliable; give the PSF with --psf-um SZ,SXY if it is known")
+    for m in msgs:
+        warnings.warn(m, AccuracyWarning, stacklevel=3)
+    return msgs
+
+
 def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(None, None), n_beads: int = 8,
                  stride: int = 1):
     """Fit the Gaussian PSF widths (sigma_z, sigma_xy) in µm on the best-visible beads of one stack.
@@ -112,7 +153,9 @@ def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(Non
     on a shrinking 3 x 3 design in log space); each evaluation refits centres,
     radii and levels, iterated to convergence (``tol=0``: an early stop would
     add noise to the costs the design compares).  ``stride`` is passed to
-    :func:`~tapjump.tracking.refine.refine_stack`.
+    :func:`~tapjump.tracking.refine.refine_stack`.  Each width is searched
+    within :data:`PSF_LIMITS_VOXELS` of its axis' voxel (a result on a limit:
+    :func:`psf_limit_warnings`).
     """
     c, r = np.asarray(centres, float), np.asarray(radii, float)
     voxel_um, origin_um = geometry.voxel_um, geometry.origin_um
@@ -135,7 +178,8 @@ def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(Non
     active = np.isin(np.flatnonzero(near), pick)  # fit the picked beads; their neighbours stay in the model
     c, r = c[near], r[near]
     x0 = np.log([start[0] or dz, start[1] or dx])
-    log_lo, log_hi = np.log([0.05 * dz, 0.05 * dx]), np.log([3.0 * dz, 3.0 * dx])
+    lim = np.array(PSF_LIMITS_VOXELS)
+    log_lo, log_hi = np.log(lim[0] * np.array([dz, dx])), np.log(lim[1] * np.array([dz, dx]))
 
     def refresh(logs, pad):
         # every bead of the crop refitted at these widths: the picked beads' neighbours must not be the
@@ -369,6 +413,7 @@ def _locate_cold(t: _TapContext) -> TapResult:
     psf = t.psf
     if psf is None:
         psf = estimate_psf(t.img, centres, radii, t.geometry, noise=t.scene.noise, stride=t.step2)
+        psf_limit_warnings(psf, t.geometry.voxel_um)
     t.scene.psf_sigma_um = tuple(psf)
     t.with_psf(psf)
     t.lap("psf")

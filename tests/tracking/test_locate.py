@@ -114,3 +114,19 @@ def test_an_empty_stack_gives_no_bead_and_a_single_section_is_refused():
     assert res.mode == "cold" and len(res.beads) == 0
     with pytest.raises(ValueError, match="single sections go through"):
         _locate(np.zeros(SHAPE[1:], np.float32))
+
+
+def test_a_fitted_psf_width_on_a_search_limit_is_warned_about():
+    """A width on its limit (3 voxels up, 0.05 down, along its own axis) means the model does not fit: warned,
+    naming the axis; widths inside the range say nothing."""
+    from tapjump.tracking import AccuracyWarning
+    from tapjump.tracking.locate import PSF_LIMITS_VOXELS, psf_limit_warnings
+
+    vox = (24.0, 12.0, 10.0)
+    assert PSF_LIMITS_VOXELS == (0.05, 3.0)
+    assert psf_limit_warnings((71.9, 29.9), vox) == []
+    with pytest.warns(AccuracyWarning) as caught:
+        msgs = psf_limit_warnings((72.0, 0.5), vox)
+    assert len(msgs) == 2 and [str(w.message) for w in caught] == msgs
+    assert "sigma_z = 72 um ended on its upper limit (3 voxels along z)" in msgs[0] and "z step" in msgs[0]
+    assert "sigma_xy = 0.5 um ended on its lower limit (0.05 voxels along x)" in msgs[1]

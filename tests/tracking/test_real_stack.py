@@ -24,6 +24,8 @@ def test_peri_stack_tracks_and_draws(peri_stack, tmp_path, capsys):
     assert rc == 0
     said = " ".join(str(w.message) for w in caught)
     assert "beads span 10 px" in said and "the PSF is wide" in said
+    # the axial blur the fit wants lies beyond the Gaussian model's range, and the tracker says so
+    assert "sigma_z = 3 um ended on its upper limit (3 voxels along z)" in said
     text = capsys.readouterr().out
     assert "only one tap" in text
     pos = pd.read_parquet(out / "positions.parquet")
