@@ -30,7 +30,7 @@ __all__ = ["Levels", "fluid_levels", "normalise", "Container", "find_container",
 _KERNEL_DTYPES = (np.uint16, np.float32)
 
 
-def _kernel_input(a):
+def kernel_input(a):
     """``a`` as one of the kernels' pixel types, ``_KERNEL_DTYPES`` (a copy only where it converts)."""
     a = np.asarray(a)
     if a.dtype in _KERNEL_DTYPES:
@@ -79,7 +79,7 @@ def fluid_levels(image, *, inside=None, dark_pct: float = 2.0, fluid_pct: float 
         ny, nx = (img.shape[1] // b) * b, (img.shape[2] // b) * b
         if means is None:
             means = np.empty((img.shape[0], ny // b, nx // b), np.float64)
-            K.block_mean_norm(_kernel_input(img[:, :ny, :nx]), 1, b, b, np.zeros(img.shape[0]),
+            K.block_mean_norm(kernel_input(img[:, :ny, :nx]), 1, b, b, np.zeros(img.shape[0]),
                               np.ones(img.shape[0]), means)
         elif means.shape != (img.shape[0], ny // b, nx // b):
             raise ValueError(f"fluid_levels: block means of shape {means.shape}, expected "
@@ -129,7 +129,7 @@ def tap_blocks(image, geometry: Geometry, *, inside=None):
     nz, ny, nx = img.shape
     m1 = np.empty((nz, -(-ny // f[1]), -(-nx // f[2])), np.float64)
     m2 = np.empty((nz, ny // b, nx // b), np.float64)
-    K.slice_block_means(_kernel_input(img), int(f[1]), int(b), m1, m2)
+    K.slice_block_means(kernel_input(img), int(f[1]), int(b), m1, m2)
     lv = fluid_levels(img, inside=inside, block=b, means=m2)
     inv = 1.0 / (lv.fluid - lv.dark)
     coarse = ((m1 - lv.dark[:, None, None]) * inv[:, None, None]).astype(np.float32)
@@ -146,7 +146,7 @@ def normalise(image, levels: Levels) -> np.ndarray:
 
     img = image[None] if image.ndim == 2 else image
     out = np.empty(img.shape, np.float32)
-    K.normalise_slices(_kernel_input(img), np.asarray(levels.dark, np.float64),
+    K.normalise_slices(kernel_input(img), np.asarray(levels.dark, np.float64),
                        1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
     return out[0] if image.ndim == 2 else out
 
@@ -157,7 +157,7 @@ def block_normalised(image, levels: Levels, factors) -> np.ndarray:
     img = image[None] if image.ndim == 2 else image
     f = (1,) * (3 - len(factors)) + tuple(int(v) for v in factors)[-3:]
     out = np.empty(tuple(-(-n // b) for n, b in zip(img.shape, f)), np.float32)
-    K.block_mean_norm(_kernel_input(img), f[0], f[1], f[2], np.asarray(levels.dark, np.float64),
+    K.block_mean_norm(kernel_input(img), f[0], f[1], f[2], np.asarray(levels.dark, np.float64),
                       1.0 / np.asarray(levels.fluid - levels.dark, np.float64), out)
     return out[0] if image.ndim == 2 else out
 
@@ -319,7 +319,7 @@ def block_mean(arr, factors):
     if a.ndim == 3 and a.dtype.kind in "fiu":
 
         out = np.empty(tuple(-(-n // b) for n, b in zip(a.shape, f)), np.float32)
-        K.block_mean_norm(_kernel_input(a), f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
+        K.block_mean_norm(kernel_input(a), f[0], f[1], f[2], np.zeros(a.shape[0]), np.ones(a.shape[0]), out)
         return out
     pad = [(0, (-n) % b) for n, b in zip(a.shape, f)]
     if any(p[1] for p in pad):

@@ -125,17 +125,17 @@ def psf_limit_warnings(psf_sigma_um, voxel_um) -> list[str]:
     import warnings
 
     msgs = []
+    wide = {"z": "a blur wider than the model allows, or a z step other than the nominal one",
+            "x": "a blur wider than the model allows"}
     for name, axis, sigma, vox in (("sigma_z", "z", psf_sigma_um[0], voxel_um[0]),
                                    ("sigma_xy", "x", psf_sigma_um[1], voxel_um[2])):
-        lo, hi = PSF_LIMITS_VOXELS[0] * vox, PSF_LIMITS_VOXELS[1] * vox
-        for bound, word, what in ((hi, "upper", "a blur wider than the model allows, or a z step other than the "
-                                   "nominal one" if axis == "z" else "a blur wider than the model allows"),
-                                  (lo, "lower", "edges sharper than a voxel resolves")):
-            if abs(sigma - bound) <= 1e-3 * bound:
-                msgs.append(f"the fitted PSF width {name} = {sigma:.3g} um ended on its {word} limit "
-                            f"({PSF_LIMITS_VOXELS[1 if word == 'upper' else 0]:g} voxels along {axis}): the Gaussian "
-                            f"blur model does not describe these images along {axis} ({what}); positions and "
-                            f"sigmas along {axis} are less reliable; give the PSF with --psf-um SZ,SXY if it is known")
+        for limit, word, what in ((PSF_LIMITS_VOXELS[1], "upper", wide[axis]),
+                                  (PSF_LIMITS_VOXELS[0], "lower", "edges sharper than a voxel resolves")):
+            if abs(sigma - limit * vox) <= 1e-3 * limit * vox:
+                msgs.append(f"the fitted PSF width {name} = {sigma:.3g} um ended on its {word} limit ({limit:g} "
+                            f"voxels along {axis}): the Gaussian blur model does not describe these images along "
+                            f"{axis} ({what}); positions and sigmas along {axis} are less reliable; give the PSF "
+                            "with --psf-um SZ,SXY if it is known")
     for m in msgs:
         warnings.warn(m, AccuracyWarning, stacklevel=3)
     return msgs

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import _kernels as K
-from .detect import _kernel_input, block_mean
+from .detect import kernel_input, block_mean
 from .geometry import Geometry
 
 __all__ = ["RefineResult", "refine_stack", "effective_sigmas", "neighbour_lists", "colour_classes", "model_image", "image_noise",
@@ -387,7 +387,7 @@ def refine_stack(image, centres_um, radii_um, geometry: Geometry, *, n_sweeps: i
     img = np.ascontiguousarray(image)
     if img.dtype.kind not in "uif":
         raise ValueError(f"refine_stack needs a real-valued image, not {img.dtype}")
-    img = _kernel_input(img)   # uint16 or float32: the pixel types fit_beads is compiled for
+    img = kernel_input(img)   # uint16 or float32: the pixel types fit_beads is compiled for
     # fresh C-ordered, writeable float64 copies: one kernel signature whatever the caller passed (a read-only
     # or Fortran-ordered array would make numba compile fit_beads again, ~10 s each)
     centres = np.array(np.asarray(centres_um, np.float64).reshape(-1, 3), order="C")
