@@ -20,7 +20,9 @@ def test_zarr_reading_streams_one_tap_at_a_time(tmp_path):
     res = measure_read(path)
     stack = res["stack_bytes"]
     assert res["n_taps"] == n_taps and stack == 2 * 32 * 256 * 512
-    # after the first tap, nine more taps raise the peak by less than half a stack (nothing accumulates) ...
-    assert res["peak_rss"] - res["peak_rss_after_first"] < 0.5 * stack
+    # after the first tap, nine more taps raise the peak by less than two stacks: were the taps kept,
+    # they would add nine; decompressor buffers and the allocator's arenas move it by a few MiB, which
+    # half a stack (4 MiB) did not always cover in a busy parallel run
+    assert res["peak_rss"] - res["peak_rss_after_first"] < 2 * stack
     # ... and the whole read stays far below the sequence's size
     assert res["peak_rss"] - res["baseline_rss"] < 0.5 * n_taps * stack
