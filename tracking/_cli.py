@@ -89,7 +89,9 @@ def register(sub) -> None:
                    help="replace an earlier `tapjump track` output in --out made from other images or settings")
     add_sequence_options(p)
     p.add_argument("--workers", type=int, default=1, help="parallel dask worker processes (default 1)")
-    p.add_argument("--scheduler", help="address of a running dask scheduler (e.g. tcp://host:8786)")
+    p.add_argument("--scheduler", help="address of a running dask scheduler (e.g. tcp://host:8786; the taps are split into "
+                        "max(--workers, 2) blocks, each starting cold), or 'synchronous' to run those blocks "
+                        "one after another in this process")
     p.add_argument("--psf-um", type=_floats(2), metavar="SZ,SXY",
                    help="Gaussian PSF widths sigma_z,sigma_xy in µm (default: fitted on the first tap)")
     p.add_argument("--cold", action="store_true", help="no warm start: detect every tap from scratch")

@@ -161,17 +161,19 @@ def _blocks(n: int, k: int) -> list[list[int]]:
     return [list(range(a, b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
 
 
-def track_manifest(seq, config: TrackConfig, diameter_um: float, files: dict) -> dict:
+def track_manifest(seq, config: TrackConfig, diameter_um: float, files: dict, n_blocks: int = 1) -> dict:
     """The manifest of a ``track`` output: the sequence's identity and every setting that changes the result.
 
-    ``files`` is the input's :func:`~tapjump.outputs.fingerprint`.  A rerun
+    ``files`` is the input's :func:`~tapjump.outputs.fingerprint`; ``n_blocks`` the
+    number of blocks of taps, each starting cold (a parallel run's split).  A rerun
     into the same folder resumes only when this is unchanged (:mod:`tapjump.outputs`).
     """
     inputs = {"format": seq.meta.source, "n_taps": len(seq), "taps": [int(t) for t in seq.taps],
               "shape": list(seq.shape), "dtype": str(seq.dtype), "voxel_um": list(seq.voxel_um),
               "origin_um": list(seq.origin_um), "channel": seq.meta.channel, "z_direction": seq.meta.z_direction,
               "files": files}
-    m = make_manifest("track", inputs, {"diameter_um": float(diameter_um), "config": config.to_dict()})
+    m = make_manifest("track", inputs, {"diameter_um": float(diameter_um), "config": config.to_dict(),
+                                        "blocks": int(n_blocks)})
     m["paths"] = {"input": str(Path(seq.path).resolve())}   # not compared: moved data resume by content
     return m
 
@@ -193,8 +195,12 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
     progress : bool
         Show a progress bar (taps).
     scheduler : str, optional
-        Address of a running dask scheduler; otherwise ``config.workers > 1``
-        starts a local cluster of processes.
+        Address of a running dask scheduler (``tcp://host:port``), or
+        ``"synchronous"``: the same blocks of taps run one after another in
+        this process (the reference a distributed run reproduces exactly).
+        Either splits the taps into ``max(config.workers, 2)`` blocks, each
+        starting cold.  None: ``config.workers > 1`` starts a local cluster
+        of that many processes, 1 runs in this process.
     csv : bool
         Also write CSV copies of the tables.
     overwrite : bool
@@ -232,13 +238,14 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         out_dir = Path(out)
     # the input's content, once (an output written inside the input folder is not part of it)
     files = fingerprint(seq.path, exclude=[out_dir])
+    n = len(seq)
+    blocks = _blocks(n, config.workers if scheduler is None else max(config.workers, 2))
     if out is not None:
-        prepare_folder(out_dir, track_manifest(seq, config, diameter, files), overwrite=overwrite, inputs=[seq.path])
+        prepare_folder(out_dir, track_manifest(seq, config, diameter, files, len(blocks)), overwrite=overwrite,
+                       inputs=[seq.path])
     parts = out_dir / "parts"
     parts.mkdir(parents=True, exist_ok=True)
-    n = len(seq)
     t_start = time.perf_counter()
-    blocks = _blocks(n, config.workers if scheduler is None else max(config.workers, 2))
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -422,6 +429,8 @@ def _block_task(seq, indices, parts, config, radius):
 
 
 def _run_dask(seq, blocks, parts, config, radius, bar, scheduler):
+    if scheduler == "synchronous":   # the distributed run's blocks, in this process, in order
+        return [info for b in blocks for info in _run_serial(seq, b, parts, config, radius, bar)]
     from dask.distributed import Client, LocalCluster
 
     if scheduler:

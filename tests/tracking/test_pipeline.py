@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import tapjump.acquisition as aq
@@ -160,6 +161,64 @@ def test_parallel_blocks_on_a_local_dask_cluster_match_serial(tmp_path):
     np.testing.assert_allclose(a, b, atol=0.1)   # micrometres: cold and warm fits meet at the same optimum
     assert par.positions.particle.nunique() == 8
     assert list(par.jumps.tap) == list(serial.jumps.tap) == [2]
+
+
+@pytest.fixture
+def dask_scheduler(tmp_path):
+    """A ``dask scheduler`` and a ``dask worker`` of two single-thread processes, started as a user would."""
+    import subprocess
+    import sys
+    import time
+
+    from dask.distributed import Client
+
+    info = tmp_path / "scheduler.json"
+    common = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--scheduler-file", str(info),
+                               "--port", "0", "--no-dashboard"], **common)]
+    try:
+        t0 = time.monotonic()
+        while not info.is_file() and time.monotonic() - t0 < 60:
+            time.sleep(0.2)
+        assert info.is_file(), "the dask scheduler did not start within 60 s"
+        procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", "--scheduler-file", str(info),
+                                       "--nworkers", "2", "--nthreads", "1", "--no-dashboard",
+                                       "--local-directory", str(tmp_path / "dask-worker")], **common))
+        address = json.loads(info.read_text())["address"]
+        with Client(address) as client:
+            client.wait_for_workers(2, timeout=120)
+        yield address
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in reversed(procs):
+            try:
+                p.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def test_a_separately_started_dask_scheduler_reproduces_the_in_process_run(tmp_path, dask_scheduler):
+    """``track(..., scheduler=ADDRESS)`` on a scheduler and workers started apart from tapjump gives positions,
+    particle ids and jumps identical to the same two blocks of taps run in this process
+    (``scheduler="synchronous"``), and within 0.1 um of the single-block serial run."""
+    traj = _scene(seed=2)
+    seq = _write(tmp_path, traj, seed=2)
+    cfg = TrackConfig(psf_sigma_um=PSF)
+    far = track(seq, tmp_path / "far", config=cfg, progress=False, scheduler=dask_scheduler)
+    here = track(seq, tmp_path / "here", config=cfg, progress=False, scheduler="synchronous")
+    run = json.loads((tmp_path / "far" / "run.json").read_text())
+    assert [t["mode"] for t in run["taps"]] == ["cold", "warm", "cold", "warm"]
+    pd.testing.assert_frame_equal(far.positions, here.positions)
+    pd.testing.assert_frame_equal(far.jumps, here.jumps)
+    assert list(far.jumps.tap) == [2]
+    serial = track(seq, None, config=cfg, progress=False)
+    a = serial.positions.sort_values(["tap", "x_um"])[["x_um", "y_um", "z_um"]].to_numpy()
+    b = far.positions.sort_values(["tap", "x_um"])[["x_um", "y_um", "z_um"]].to_numpy()
+    np.testing.assert_allclose(a, b, atol=0.1)
+    # the block split is part of the output's identity: a serial rerun into the same folder does not reuse it
+    with pytest.raises(OutputError, match="blocks"):
+        track(seq, tmp_path / "far", config=cfg, progress=False)
 
 
 @pytest.mark.parametrize("psf", [(24.0, 12.0), (40.0, 20.0)])
