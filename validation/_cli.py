@@ -15,6 +15,7 @@ BENCHMARKS = {
     "track": "tapjump.validation.bench.track",
     "stress": "tapjump.validation.bench.stress",
     "fuzz": "tapjump.validation.bench.fuzz",
+    "dask": "tapjump.validation.bench.scaleout",
 }
 
 

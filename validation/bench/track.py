@@ -17,7 +17,9 @@ writes into ``--out``:
     outside the per-tap work: linking, jumps, writing), recall, precision,
     centre RMSE per axis and combined (RMS over axes) in D, RMSE over the
     Cramer-Rao bound, displacement RMSE, jump recall, ``pareto`` (on its
-    scene's front), the 1-minute load before and after, the tracker's
+    scene's front), ``stack_mib`` (one stack in memory) and ``peak_rss_mib``
+    (this process's peak resident memory over the row's runs, Linux; the
+    interpreter and its libraries included), the 1-minute load before and after, the tracker's
     per-stage seconds and skipped fraction; the markdown adds the speed and
     accuracy ratios to each trackpy variant measured in this run.
 ``pareto.png``
@@ -174,6 +176,28 @@ def machine_info() -> dict:
             "date_utc": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
 
 
+def reset_peak_rss() -> bool:
+    """Reset this process's peak resident memory (Linux ``/proc/self/clear_refs``); False where that is not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mib() -> float:
+    """This process's peak resident memory since the last :func:`reset_peak_rss`, MiB (VmHWM; NaN off Linux)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return math.nan
+
+
 def _load1() -> float:
     return os.getloadavg()[0] if hasattr(os, "getloadavg") else math.nan
 
@@ -198,7 +222,8 @@ def _synthetic_source(window, params, n_taps: int, seed: int):
     return pd.concat(rows, ignore_index=True)
 
 
-def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, seed: int = 0) -> Path:
+def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, seed: int = 0,
+                 format: str = "tiff-folder") -> Path:
     """Render scene ``name`` of :data:`SCENES` into ``out`` (kept if already complete).
 
     Parameters
@@ -216,6 +241,9 @@ def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, see
         Taps when ``taps`` is None.
     seed : int
         Noise seed.
+    format : str
+        Sequence format (:func:`tapjump.acquisition.writers.write_sequence`): the
+        default per-tap TIFF folder, or ``"zarr"`` (Blosc/zstd-compressed).
 
     Returns
     -------
@@ -247,7 +275,7 @@ def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, see
         src = _synthetic_source(window, params, n_taps, seed)
         taps = None
     out.parent.mkdir(parents=True, exist_ok=True)
-    return render_sequence(src, out, params=params, window=window, taps=taps)
+    return render_sequence(src, out, params=params, window=window, taps=taps, format=format)
 
 
 # ============================================================================ trackpy
@@ -448,6 +476,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
 
     cfg = tracker_config(setting, params)
     firsts, laters, walls, stage0 = [], [], [], None
+    rss_ok = reset_peak_rss()
     for k in range(repeats):
         out = runs_dir / run_dir_name(setting, k)
         if out.exists():      # a run cut short: its timings would be partial
@@ -465,7 +494,8 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
            "warnings": "; ".join(msgs), "first_tap_stage_s": json.dumps({k: round(v, 2) for k, v in
                                                                         (stage0 or {}).items()}),
            "later_tap_stage_s": json.dumps(_stage_medians(later_taps)),
-           "skipped_fraction": _median([t.get("skipped_fraction", math.nan) for t in later_taps])}
+           "skipped_fraction": _median([t.get("skipped_fraction", math.nan) for t in later_taps]),
+           "peak_rss_mib": peak_rss_mib() if rss_ok else math.nan}
     row.update(_score_row(res.positions, truth, seq, params, jumps=res.jumps))
     return row
 
@@ -473,6 +503,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
 def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
     firsts, laters, links = [], [], []
     D = seq.diameter_um or DIAMETER_UM
+    rss_ok = reset_peak_rss()
     for _ in range(cfg.repeats):
         pos, secs, link_s = trackpy_baseline(seq, diameter_um=D, variant=variant,
                                              mass_percentile=cfg.mass_percentile, search_range_D=cfg.search_range_D)
@@ -483,19 +514,22 @@ def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
            "link_s": _median(links), "modes": "", "config": json.dumps({"variant": variant,
                                                                          "mass_percentile": cfg.mass_percentile,
                                                                          "search_range_D": cfg.search_range_D}),
-           "warnings": "", "first_tap_stage_s": "", "later_tap_stage_s": "", "skipped_fraction": math.nan}
+           "warnings": "", "first_tap_stage_s": "", "later_tap_stage_s": "", "skipped_fraction": math.nan,
+           "peak_rss_mib": peak_rss_mib() if rss_ok else math.nan}
     row.update(_score_row(pos, truth, seq, params))
     return row
 
 
 COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "link_s",
            "recall", "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
-           "disp_rmse_x_D", "jump_recall", "pareto", "load_before", "load_after", "finished_utc", "modes", "config",
+           "disp_rmse_x_D", "jump_recall", "pareto", "stack_mib", "peak_rss_mib", "load_before", "load_after",
+           "finished_utc", "modes", "config",
            "skipped_fraction", "first_tap_stage_s", "later_tap_stage_s", "warnings"]
 
 #: the columns of the markdown table
 MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "recall", "precision", "rmse_x_D",
-              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "repeats", "load_before"]
+              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "stack_mib", "peak_rss_mib", "repeats",
+              "load_before"]
 
 
 def _row_key(scene: str, method: str) -> str:
@@ -589,7 +623,7 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
             row = _tapjump_row(name, seq, truth, params, method.split(" ", 1)[1], out / "runs" / name,
                                cfg.repeats, progress)
         row.update(scene=name, shape="x".join(map(str, seq.shape)), taps=len(seq), repeats=cfg.repeats,
-                   load_before=round(load0, 2),
+                   stack_mib=round(seq.nbytes_per_tap / 2**20, 1), load_before=round(load0, 2),
                    load_after=round(_load1(), 2), finished_utc=time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()))
         lt = row["later_tap_s"]
         row["s_per_stack"] = lt if math.isfinite(lt) else row["first_tap_s"]
@@ -597,7 +631,7 @@ def bench_track(cfg: BenchTrackConfig, *, progress: bool = True):
         rows.append(row)
         say(f"  {time.perf_counter() - t0:.0f} s: first tap {row['first_tap_s']:.2f} s, later taps "
             f"{row['later_tap_s']:.2f} s/stack, recall {row['recall']:.3f}, precision {row['precision']:.3f}, "
-            f"RMSE {row['rmse_D']:.2e} D" + (f" [{row['warnings']}]" if row.get("warnings") else ""))
+            f"RMSE {row['rmse_D']:.2e} D, peak RSS {row['peak_rss_mib']:.0f} MiB" + (f" [{row['warnings']}]" if row.get("warnings") else ""))
     table = pd.DataFrame(rows)
     if "repeats" in table.columns:    # rows saved before the column existed were single runs
         table["repeats"] = table["repeats"].fillna(1).astype(int)

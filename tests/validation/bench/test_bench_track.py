@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import numpy as np
 import pandas as pd
@@ -110,6 +111,9 @@ def test_tracker_row_matches_an_independent_scoring(report):
     assert row["later_tap_s"] == pytest.approx(np.median([t["seconds"] for t in run["taps"][1:]]))
     assert json.loads(row["config"])["psf_sigma_um"] == [params.psf_sigma_z_um, params.psf_sigma_xy_um]
     assert row["taps"] == len(seq) == 2
+    assert row["stack_mib"] == pytest.approx(round(seq.nbytes_per_tap / 2**20, 1))
+    if sys.platform.startswith("linux"):   # the process held the stack, the interpreter and its libraries
+        assert row["stack_mib"] < 100 < row["peak_rss_mib"] < 8192
 
 
 def test_trackpy_row_exists_and_is_scored(report):
@@ -207,3 +211,16 @@ def test_bad_parameters_are_clear():
         BenchTrackConfig(settings=["turbo"])
     with pytest.raises(ParameterError, match="repeats"):
         BenchTrackConfig(repeats=0)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads and resets VmHWM in /proc (Linux only)")
+def test_peak_rss_sees_an_allocation_and_forgets_it_when_reset():
+    from tapjump.validation.bench.track import peak_rss_mib, reset_peak_rss
+
+    assert reset_peak_rss()
+    before = peak_rss_mib()
+    a = np.ones(256 * 2**20 // 8)     # 256 MiB, touched
+    high = peak_rss_mib()
+    del a
+    assert high - before > 240
+    assert reset_peak_rss() and peak_rss_mib() < high - 200
