@@ -31,6 +31,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from tapjump.validation.bench.track import machine_info, markdown, render_scene
+
 __all__ = ["bench_dask", "add_arguments", "run"]
 
 # runs `tapjump track ...` in this process and prints its peak RSS (VmHWM, bytes) as the last stdout line
@@ -53,8 +55,6 @@ sys.exit(rc)
 
 def _scene_sequence(out: Path, scene: str, n_taps: int, seed: int) -> Path:
     """The benchmark's zarr sequence in ``out/scene.zarr``, rendered unless already complete."""
-    from tapjump.validation.bench.track import render_scene
-
     return render_scene(scene, out / "scene.zarr", n_taps=n_taps, seed=seed, format="zarr")
 
 
@@ -146,7 +146,6 @@ def bench_dask(out, *, sequence=None, scene: str = "large", n_taps: int = 100, w
     from tapjump.acquisition import open_sequence
     from tapjump.errors import ParameterError
     from tapjump.files import atomic_write_text
-    from tapjump.validation.bench.track import machine_info, markdown
 
     workers = [int(w) for w in workers]
     if not workers or min(workers) < 1:
