@@ -74,6 +74,14 @@ class TrackConfig(Config):
         against its neighbours' previous-tap positions, and the warm taps' errors
         are 1.5-5x the cold tap's, growing with the cage motion; a second sweep
         brings them back to the cold level for ~40 % more warm time).
+    still_sigma : float
+        With ``warm_sweeps`` >= 2, a bead whose centre and radius moved by at most
+        ``still_sigma`` standard errors in a warm tap's first sweep agrees with its previous
+        fit within the noise: it keeps that sweep's fit, and only the beads that moved and
+        their neighbours get the other sweeps.  A bead that did not move steps by about
+        sqrt(2) standard errors (two noisy estimates of one centre), so 5 sweeps about 1 in
+        600 of them again, while the cage motion of 0.002 D moves a bead by 20 or more
+        standard errors on the ``realistic`` scene.  0: every bead gets every sweep.
     lost_chi : float
         A warm fit whose residual RMS exceeds ``lost_chi`` times its reference (its
         previous residual, at least the tap's median) is refitted with its
@@ -159,6 +167,7 @@ class TrackConfig(Config):
     n_iter: int = 8
     warm_start: bool = True
     warm_sweeps: int = 2
+    still_sigma: float = 5.0
     lost_chi: float = 1.5
     min_visible: float = 0.35
     search_range_D: float = 0.95
@@ -185,6 +194,9 @@ class TrackConfig(Config):
                 raise ParameterError(f"{name}={v!r} must be a positive number")
 
         positive("diameter_um", allow_none=True)
+        if not (isinstance(self.still_sigma, (int, float)) and math.isfinite(self.still_sigma)
+                and self.still_sigma >= 0):
+            raise ParameterError(f"still_sigma={self.still_sigma!r} must be a number >= 0 (0: no one-step check)")
         for name in ("search_range_D", "jump_search_D", "layer_D", "jump_ratio", "lost_chi", "min_visible", "max_shift_D"):
             positive(name)
         for name in ("n_sweeps", "n_iter", "warm_sweeps", "workers", "stride", "max_sweeps"):

@@ -67,6 +67,7 @@ class TapResult:
     n_refit: int = 0                # beads refined
     n_new: int = 0                  # beads re-detected on a warm tap
     n_lost: int = 0                 # warm beads dropped
+    n_still: int = 0                # warm beads unmoved after the first sweep (not swept again)
     skipped_fraction: float = 0.0   # fraction of the cold-tap work a warm tap did not do
     scene: SceneInfo = field(default_factory=SceneInfo)
     timings: dict = field(default_factory=dict)  # seconds per stage
@@ -437,8 +438,7 @@ def _locate_warm(t: _TapContext, prev: pd.DataFrame, coarse) -> TapResult:
     t.with_psf(t.scene.psf_sigma_um)
     kw = t.refine_kw()
     fgeo = t.fit_geometry()
-    res = refine_stack(t.grid().image, c0, r0, fgeo, n_sweeps=t.config.warm_sweeps, levels=_prev_levels(prev), **kw)
-    n_refit = len(c0)
+    res, n_refit, n_still = _warm_refine(t, c0, r0, _prev_levels(prev), fgeo, kw)
     t.lap("warm_refine")
     # a bead's own previous residual is its reference: beads cut by a face or against the wall fit worse than
     # the median on every tap, and judged against the median alone they were dropped and re-detected each tap
@@ -451,7 +451,37 @@ def _locate_warm(t: _TapContext, prev: pd.DataFrame, coarse) -> TapResult:
     df = _table(res, res.centres, res.radii, n_slices, t.lo, t.hi)
     # work a warm tap skipped: bead fits not redone, and seeding/stage 2 of every bead it did not re-detect
     skipped = 1.0 - n_new / max(len(df), 1)
-    return t.result(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, skipped_fraction=skipped)
+    return t.result(df, "warm", n_refit=n_refit, n_new=n_new, n_lost=n_lost, n_still=n_still,
+                    skipped_fraction=skipped)
+
+
+def _warm_refine(t: _TapContext, c0, r0, levels, fgeo, kw):
+    """Refine the previous tap's beads on this tap: one sweep, then the other sweeps only where something moved.
+
+    With ``still_sigma`` > 0 and ``warm_sweeps`` >= 2, every bead first gets one sweep
+    against its neighbours' previous fits.  A bead whose centre and radius moved by at most
+    ``still_sigma`` standard errors agrees with its previous fit within the noise: it keeps
+    that sweep's fit.  The beads that moved, and every bead within 2.2 R of one (their
+    models hold the moved bead), get the remaining ``warm_sweeps - 1`` sweeps (and the
+    settling sweeps), the others frozen.  On a tap where every bead moved this is the
+    plain ``warm_sweeps`` sweeps.  Returns (fits, beads refitted after the first sweep,
+    beads found still).
+    """
+    cfg = t.config
+    img = t.grid().image
+    if cfg.still_sigma <= 0 or cfg.warm_sweeps < 2 or len(c0) == 0:
+        return refine_stack(img, c0, r0, fgeo, n_sweeps=cfg.warm_sweeps, levels=levels, **kw), len(c0), 0
+    first = refine_stack(img, c0, r0, fgeo, n_sweeps=1, levels=levels, **dict(kw, settle_sigma=0.0))
+    step = np.abs(np.column_stack([first.centres - c0, first.radii - r0]))
+    with np.errstate(invalid="ignore"):
+        still = np.all(step <= cfg.still_sigma * first.sigma[:, :4], axis=1)   # a NaN sigma is no agreement
+    if still.all():
+        return first, len(c0), len(c0)
+    active = _around(first.centres, ~still, 2.2 * t.radius_um)
+    res = refine_stack(img, first.centres, first.radii, fgeo, n_sweeps=cfg.warm_sweeps - 1, levels=first.levels,
+                       active=active, **dict(kw, max_sweeps=max(1, kw.get("max_sweeps", 1) - 1)))
+    _keep_frozen_stats(res, first, active)
+    return res, len(c0), int(still.sum())
 
 
 def _judge(t: _TapContext, r, c0, chi_prev):

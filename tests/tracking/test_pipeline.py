@@ -236,6 +236,35 @@ def test_estimate_psf_recovers_the_widths_of_a_model_stack(psf):
     assert sz == pytest.approx(psf[0], rel=0.04) and sxy == pytest.approx(psf[1], rel=0.04)
 
 
+def test_a_bead_that_did_not_move_keeps_its_first_sweep(tmp_path):
+    """Taps 0-2 image the same packing (fresh noise), then bead 0 moves 3 um: on the still taps every bead
+    stays within the noise in the first warm sweep and is not swept again; on tap 3 seven beads are still
+    (bead 0 and the bead within 2.2 R of it, above it, get the second sweep).  Every centre stays within 5
+    of its reported standard errors of the truth, and near the fit that sweeps every bead twice."""
+    base = _scene(seed=4, n_taps=1)[0]
+    moved = base.copy()
+    moved[0] += np.array([0.0, 3.0, 0.0])
+    traj = [base, base, base, moved]
+    seq = _write(tmp_path, traj, seed=4)
+    res = track(seq, None, config=TrackConfig(psf_sigma_um=PSF), progress=False)
+    taps = res.run["taps"]
+    assert [t["n_still"] for t in taps] == [0, 8, 8, 7]
+    from scipy.spatial import cKDTree
+
+    pos = res.positions.sort_values(["tap", "particle"])
+    for t, c in enumerate(traj):
+        got = pos[pos.tap == t]
+        xyz = got[["z_um", "y_um", "x_um"]].to_numpy()
+        sig = got[["sigma_z_um", "sigma_y_um", "sigma_x_um"]].to_numpy()
+        _, idx = cKDTree(c).query(xyz)
+        assert len(set(idx)) == 8 and np.all(np.abs(xyz - c[idx]) < 5 * sig)
+    full = track(seq, None, config=TrackConfig(psf_sigma_um=PSF, still_sigma=0.0), progress=False)
+    assert [t["n_still"] for t in full.run["taps"]] == [0, 0, 0, 0]
+    a = pos[["x_um", "y_um", "z_um"]].to_numpy()
+    b = full.positions.sort_values(["tap", "particle"])[["x_um", "y_um", "z_um"]].to_numpy()
+    assert np.max(np.abs(a - b)) < 0.5   # um: within a few standard errors of the fully swept fit
+
+
 def test_a_stage_shift_is_registered_and_the_beads_followed(tmp_path):
     """The whole field moves 96 um in y and 84 um in x before tap 2 (8 and 7 voxels): the registration (on
     block means) measures it, the warm start carries the beads along, links and positions stay right."""

@@ -13,7 +13,7 @@ writes into ``--out``:
     cold tap), ``later_tap_s`` (median over the later taps: warm where the
     setting warm-starts) -- both from the image in memory: reading the file
     is timed for neither method --, ``s_per_stack`` (``later_tap_s``, or the first tap's
-    with one tap), ``link_s`` (trackpy: ``link``; tapjump: the wall time
+    with one tap), ``read_s`` (tapjump: median seconds to read a later tap's stack from its file), ``link_s`` (trackpy: ``link``; tapjump: the wall time
     outside the per-tap work: linking, jumps, writing), recall, precision,
     centre RMSE per axis and combined (RMS over axes) in D, RMSE over the
     Cramer-Rao bound, displacement RMSE, jump recall, ``pareto`` (on its
@@ -60,6 +60,8 @@ SCENES = {
                   ("default", "psf given", "stride 2", "fast", "fast, psf given")),
     "lowsnr": ("lowsnr", (100, 256, 256), {}, ("default", "psf given", "stride 2", "fast", "fast, psf given")),
     "large": ("realistic", (240, 500, 500), {}, ("default", "psf given", "fast", "fast, psf given")),
+    # nothing moves: the same packing on every tap, fresh noise (a warm tap's cost against reading it)
+    "still": ("realistic", (100, 256, 256), {"motion_D": 0.0}, ("default", "psf given", "fast, psf given")),
     # CI-sized: coarse voxels (D = 25 px laterally) on a small window
     "quick": ("realistic", (32, 80, 80), {"voxel_um": [48.0, 24.0, 24.0]}, ("default", "fast, psf given")),
 }
@@ -76,6 +78,7 @@ SETTINGS = {
     "fast, psf given": {**_FAST, "psf_sigma_um": "psf"},
     "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # fast by stride, not block means
     "one warm sweep": {"warm_sweeps": 1},
+    "psf given, every sweep": {"psf_sigma_um": "psf", "still_sigma": 0.0},   # no bead kept after its first sweep
     "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
 
@@ -203,8 +206,9 @@ def _load1() -> float:
 
 
 # ============================================================================ scenes
-def _synthetic_source(window, params, n_taps: int, seed: int):
-    """A jittered dense FCC packing (phi 0.58) around ``window``, moved by cage-sized steps each tap."""
+def _synthetic_source(window, params, n_taps: int, seed: int, motion_D: float = 0.004):
+    """A jittered dense FCC packing (phi 0.58) around ``window``, each tap's beads placed uniformly within
+    ``motion_D`` (in D, per axis) of their sites: cage-sized steps, or none with 0."""
     import numpy as np
     import pandas as pd
 
@@ -216,7 +220,7 @@ def _synthetic_source(window, params, n_taps: int, seed: int):
     rng = np.random.default_rng(seed)
     rows = []
     for t in range(n_taps):
-        p = c + rng.uniform(-0.004, 0.004, c.shape) * D
+        p = c + rng.uniform(-motion_D, motion_D, c.shape) * D
         rows.append(pd.DataFrame({"tap": t, "particle": np.arange(len(c)), "x_um": p[:, 2] + x0,
                                   "y_um": p[:, 1] + y0, "z_um": p[:, 0]}))
     return pd.concat(rows, ignore_index=True)
@@ -255,6 +259,13 @@ def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, see
     if (out / "truth.parquet").is_file() and (out / "render.json").is_file():
         return out
     preset, (Z, Y, X), overrides, _ = SCENES[name]
+    overrides = dict(overrides)
+    motion_D = overrides.pop("motion_D", 0.004)    # of the synthetic packing, not of the render
+    if "motion_D" in SCENES[name][2] and source is not None:
+        from tapjump.errors import ParameterError
+
+        raise ParameterError(f"scene {name!r} images a synthetic packing that does not move; "
+                             "render it without a simulation source (no --source)")
     params = RenderParams.preset(preset).replace(seed=seed, **{k: (tuple(v) if isinstance(v, list) else v)
                                                                for k, v in overrides.items()})
     dz, dy, dx = params.voxel_um
@@ -272,7 +283,7 @@ def render_scene(name: str, out, *, source=None, taps=None, n_taps: int = 3, see
     window = Window((cx - 0.5 * X * dx, cx + 0.5 * X * dx), (cy - 0.5 * Y * dy, cy + 0.5 * Y * dy),
                     (params.floor_z_um, params.floor_z_um + Z * dz))
     if source is None:
-        src = _synthetic_source(window, params, n_taps, seed)
+        src = _synthetic_source(window, params, n_taps, seed, motion_D)
         taps = None
     out.parent.mkdir(parents=True, exist_ok=True)
     return render_sequence(src, out, params=params, window=window, taps=taps, format=format)
@@ -495,6 +506,7 @@ def _tapjump_row(scene, seq, truth, params, setting, runs_dir, repeats, progress
                                                                         (stage0 or {}).items()}),
            "later_tap_stage_s": json.dumps(_stage_medians(later_taps)),
            "skipped_fraction": _median([t.get("skipped_fraction", math.nan) for t in later_taps]),
+           "read_s": _median([t.get("read_seconds", math.nan) for t in later_taps]),
            "peak_rss_mib": peak_rss_mib() if rss_ok else math.nan}
     row.update(_score_row(res.positions, truth, seq, params, jumps=res.jumps))
     return row
@@ -515,19 +527,21 @@ def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
                                                                          "mass_percentile": cfg.mass_percentile,
                                                                          "search_range_D": cfg.search_range_D}),
            "warnings": "", "first_tap_stage_s": "", "later_tap_stage_s": "", "skipped_fraction": math.nan,
+           "read_s": math.nan,
            "peak_rss_mib": peak_rss_mib() if rss_ok else math.nan}
     row.update(_score_row(pos, truth, seq, params))
     return row
 
 
-COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "link_s",
+COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "read_s",
+           "link_s",
            "recall", "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
            "disp_rmse_x_D", "jump_recall", "pareto", "stack_mib", "peak_rss_mib", "load_before", "load_after",
            "finished_utc", "modes", "config",
            "skipped_fraction", "first_tap_stage_s", "later_tap_stage_s", "warnings"]
 
 #: the columns of the markdown table
-MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "recall", "precision", "rmse_x_D",
+MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "read_s", "recall", "precision", "rmse_x_D",
               "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "stack_mib", "peak_rss_mib", "repeats",
               "load_before"]
 
@@ -704,7 +718,8 @@ def write_outputs(table, out) -> None:
             f"{'/'.join(str(v) for v in info['load_1_5_15'])} at the start (per row: `load_before`).\n"
             "Seconds are wall-clock per stack (`first_tap_s`: the first, cold tap; `later_tap_s`: median of the "
             "later taps, warm where the setting warm-starts), from the image in memory (reading the file is timed "
-            "for neither method); RMSE is the centre error against the truth in D. "
+            "for neither method; `read_s` is tapjump's median read of a later tap); RMSE is the centre error against "
+            "the truth in D. "
             "Compare timings only within this run.\n\n" + markdown(table, MD_COLUMNS))
     if len(rt):
         text += ("\n## Against trackpy (same run, same stacks; > 1: tapjump faster / more accurate)\n\n"

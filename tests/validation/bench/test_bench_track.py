@@ -224,3 +224,19 @@ def test_peak_rss_sees_an_allocation_and_forgets_it_when_reset():
     del a
     assert high - before > 240
     assert reset_peak_rss() and peak_rss_mib() < high - 200
+
+
+def test_the_still_scene_images_one_packing_on_every_tap(tmp_path):
+    from tapjump.simulation.render import RenderParams, Window
+    from tapjump.validation.bench.track import _synthetic_source, render_scene
+
+    params = RenderParams.preset("realistic")
+    window = Window((0.0, 1500.0), (0.0, 1500.0), (0.0, 1200.0))
+    still = _synthetic_source(window, params, 3, seed=1, motion_D=0.0)
+    moving = _synthetic_source(window, params, 3, seed=1)
+    xyz = [g[["x_um", "y_um", "z_um"]].to_numpy() for _, g in still.groupby("tap")]
+    assert len(xyz) == 3 and np.array_equal(xyz[0], xyz[1]) and np.array_equal(xyz[0], xyz[2])
+    step = np.diff(np.stack([g[["x_um", "y_um", "z_um"]].to_numpy() for _, g in moving.groupby("tap")]), axis=0)
+    assert 0 < np.abs(step).max() <= 2 * 0.004 * params.diameter_um
+    with pytest.raises(ParameterError, match="without a simulation source"):
+        render_scene("still", tmp_path / "s", source=tmp_path / "run")
