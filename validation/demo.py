@@ -17,12 +17,16 @@ Everything is written under one folder (default ``./tapjump-demo``):
 ``sim/`` (run directory), ``seq/`` (TIFF sequence with ``truth.parquet``),
 ``track/`` (positions, jumps, scores, figures) and ``demo.json`` (this
 configuration).  A finished simulation with the same configuration is reused.
+While it simulates and renders, a second process compiles the tracker's kernels
+(:mod:`tapjump.tracking.warmup`), which a first run would otherwise compile in the
+tracking stage.
 """
 
 from __future__ import annotations
 
 import json
 import shutil
+import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -122,13 +126,27 @@ def run_demo(config: DemoConfig | None = None, out="tapjump-demo", *, progress: 
 def _run_demo(config, out, *, progress: bool, quiet: bool):
     from tapjump.files import atomic_write_text
     from tapjump.outputs import claim_workspace
-    from tapjump.simulation import SimConfig, simulate
-    from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
+    from tapjump.tracking.warmup import start_background
 
     config = config or DemoConfig()
     out = Path(out)
     claim_workspace(out, "demo", config.to_dict())
     atomic_write_text(out / "demo.json", json.dumps(config.to_dict(), indent=2))
+    # the tracker's kernels compile in a second process while this one simulates and renders (on a first run
+    # most of the demo's time is numba compiling, one kernel at a time); a cached run finishes it in seconds
+    warm = start_background()
+    try:
+        return _stages(config, out, warm, progress=progress, quiet=quiet)
+    finally:
+        if warm is not None and warm.poll() is None:
+            warm.terminate()
+            warm.wait()
+
+
+def _stages(config, out, warm, *, progress: bool, quiet: bool):
+    from tapjump.simulation import SimConfig, simulate
+    from tapjump.simulation.render import RenderParams, choose_around_jumps, load_positions, render_sequence
+
     seconds = {}
 
     t0 = time.perf_counter()
@@ -162,6 +180,11 @@ def _run_demo(config, out, *, progress: bool, quiet: bool):
     seconds["render"] = time.perf_counter() - t0
 
     _say(quiet, "[3/3] tracking and scoring against the truth ...")
+    if warm is not None:
+        try:
+            warm.wait(timeout=600)   # its kernels, once in numba's cache, are loaded instead of compiled again
+        except subprocess.TimeoutExpired:
+            pass
     res = validate(seq_dir, out / "track", progress=progress and not quiet, overwrite=True)
     seconds["track"] = res.seconds
     seconds["score"] = time.perf_counter() - t0 - seconds["render"] - res.seconds
