@@ -405,8 +405,8 @@ class _BlockRunner:
         self.scene, self.scene_ready = res.scene, True
         beads = res.beads.copy()
         beads.insert(0, "tap", tap)
-        info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit, "n_still": res.n_still,
-                "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
+        info = {"tap": tap, "mode": res.mode, "n_beads": int(len(beads)), "n_refit": res.n_refit,
+                "n_still": res.n_still, "n_new": res.n_new, "n_lost": res.n_lost, "skipped_fraction": res.skipped_fraction,
                 "shift_z_um": float(shift[0]), "shift_y_um": float(shift[1]), "shift_x_um": float(shift[2]),
                 "seconds": time.perf_counter() - t0, "read_seconds": read_s, "stage_seconds": res.timings,
                 "scene": _scene_dict(res.scene), "diagnosis": diagnosis}

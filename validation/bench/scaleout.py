@@ -37,18 +37,12 @@ __all__ = ["bench_dask", "add_arguments", "run"]
 
 # runs `tapjump track ...` in this process and prints its peak RSS (VmHWM, bytes) as the last stdout line
 _WRAPPER = r"""
-import json, sys
+import json, math, sys
 from tapjump.cli import main
+from tapjump.validation.bench.track import peak_rss_mib
 rc = main(sys.argv[1:])
-hwm = 0
-try:
-    with open("/proc/self/status") as fh:
-        for line in fh:
-            if line.startswith("VmHWM:"):
-                hwm = int(line.split()[1]) * 1024
-except OSError:
-    pass
-print(json.dumps({"rc": rc, "peak_rss": hwm}))
+mib = peak_rss_mib()
+print(json.dumps({"rc": rc, "peak_rss": 0 if math.isnan(mib) else mib * 2**20}))
 sys.exit(rc)
 """
 
