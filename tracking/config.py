@@ -91,7 +91,16 @@ class TrackConfig(Config):
         their noise variance is n times smaller while a smooth model error stays.
     min_visible : float
         Smallest fraction of a bead (by the distance-transform peak, in R) that
-        is seeded.
+        is seeded: 0.12 seeds beads whose centre lies up to ~0.88 R outside a face
+        of the volume.  Such a cap darkens the top or bottom slices of the beads
+        below or above it, and left out of the model it pulls them off: with 0.35,
+        on the ``realistic`` scene of ``tapjump bench track`` (100 x 256 x 256
+        voxels, 2 taps, PSF given; a layer of caps 0.67 R above the top face) the
+        layer under the caps came out 1.9 µm low at 19 standard errors in z, the
+        scene's centre RMSE
+        0.00040/0.00034/0.00148 D (x/y/z) against 0.00011/0.00011/0.00013 D with 0.12,
+        with error/sigma 0.84-1.16 in every sigma quartile (the caps' own, larger
+        sigmas included).
     search_range_D : float
         Linking search range in bead diameters.  Hard spheres touch at 1 D, so
         below 1 D no neighbour of a bead can be a candidate for it, and jumps up
@@ -169,7 +178,7 @@ class TrackConfig(Config):
     warm_sweeps: int = 2
     still_sigma: float = 5.0
     lost_chi: float = 1.5
-    min_visible: float = 0.35
+    min_visible: float = 0.12
     search_range_D: float = 0.95
     jump_search_D: float = 2.0
     memory: int = 3

@@ -65,6 +65,16 @@ def fit_height(z_um, r2_um2, *, weights=None):
     return float(z0), (math.sqrt(R2) if R2 > 0 else math.nan)
 
 
+def _face_side(z_seed, z_slices, dz) -> int:
+    """+1 for a seed within a slice of the top slice, -1 of the bottom one (seeds on block means of 2 slices
+    sit half a slice in), else 0: a cap whose centre lies beyond that face."""
+    if z_seed >= z_slices[-1] - dz:
+        return 1
+    if z_seed <= z_slices[0] + dz:
+        return -1
+    return 0
+
+
 def stack_heights(norm, seeds_um, geometry: Geometry, *, sigma_z_um: float, pad_um: float, step: int = 1):
     """Stage 2 for every seed: (z0, y, x, R) from the slice areas r(z) of a normalised stack.
 
@@ -75,7 +85,11 @@ def stack_heights(norm, seeds_um, geometry: Geometry, *, sigma_z_um: float, pad_
     Slices whose dark area is at most 30 % of the bead's largest section, or
     0.8 R or farther from the seed's height, are left out (caps are
     dominated by blur and neighbours).  A fitted height more than 0.5 R from
-    the seed is not taken: the seed's own estimate stays.
+    the seed is not taken: the seed's own estimate stays, except for a seed in
+    (or next to) the top or bottom slice (a bead whose centre lies beyond that face: its
+    distance maximum is on the face), which is placed where the nominal radius
+    puts the centre, beyond the face by the median of sqrt(R^2 - r^2) over its
+    slices (at most R from the seed).
 
     ``step`` > 1 measures the slice areas on every step-th row and column only.
 
@@ -111,7 +125,15 @@ def stack_heights(norm, seeds_um, geometry: Geometry, *, sigma_z_um: float, pad_
             continue
         z0, R = fit_height(z[ok], a[ok] / math.pi)
         if not math.isfinite(z0) or abs(z0 - seeds[k, 0]) > 0.5 * radius_um:
-            continue
+            side = _face_side(seeds[k, 0], z, voxel_um[0])
+            if side == 0:
+                continue
+            # a cap: the seed (the distance maximum) lies on the top or bottom face and the centre beyond it;
+            # with the nominal radius each slice puts the centre sqrt(R^2 - r^2) past its own height
+            h = np.sqrt(np.clip(radius_um**2 - a[ok] / math.pi, 0.0, None))
+            z0, R = float(np.median(z[ok] + side * h)), math.nan
+            if abs(z0 - seeds[k, 0]) > radius_um:
+                continue
         wts = a[ok]
         centres[k] = (z0, np.average(cy[k, ok], weights=wts), np.average(cx[k, ok], weights=wts))
         if math.isfinite(R):

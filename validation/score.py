@@ -90,7 +90,7 @@ def _ks_pixel_locking(found_frac, true_frac):
 
 def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, voxel_um, origin_um,
           jumps: pd.DataFrame | None = None, jump_D: float = JUMP_D, ambiguous_D: float = AMBIGUOUS_D,
-          render_params=None) -> Score:
+          render_params=None, shape=None) -> Score:
     """Compare tracked positions (and the jump catalogue) with the truth table.
 
     Parameters
@@ -111,6 +111,9 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
         The image model of the sequence (its ``render.json``); adds the
         Cramer-Rao bound of an isolated bead's centre ``crb_{z,y,x}_um`` (see
         :func:`tapjump.validation.crb.crb_centre`) and ``rmse_over_crb_{z,y,x}``.
+    shape : tuple of 3 int, optional
+        Image shape (Z, Y, X) of a stack: adds the scores against the distance of
+        each true centre to the nearest face of the volume (:func:`add_face_scores`).
 
     Notes
     -----
@@ -120,7 +123,8 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     isbi_alpha, isbi_beta, isbi_jaccard (points), isbi_jaccard_tracks,
     isbi_tracks_truth/found/spurious (whole trajectories, gate 0.5 R, see
     :mod:`tapjump.validation.isbi`); crb and rmse_over_crb with ``render_params``;
-    jump scores with ``jumps``.  Single sections (``h_um`` in the positions,
+    jump scores with ``jumps``; ``face_{out,0_05,05_1,whole}_{n,calib,rmse_D}`` and
+    n_over_5sigma with ``shape``.  Single sections (``h_um`` in the positions,
     ``above`` in the truth) are matched on (x, y) and add section_n_band,
     section_abs_h_rmse_D, section_h_rmse_D and section_sign_right for the
     beads with |h| in [0.1 R, 0.9 R].
@@ -221,6 +225,8 @@ def score(positions: pd.DataFrame, truth: pd.DataFrame, *, diameter_um: float, v
     add_isbi_scores(add, positions, truth[scored_truth], unscored_found, 0.5 * R)
     if render_params is not None and not section:   # the bound is computed for stacks
         add_crb(add, render_params, ms)
+    if shape is not None and not section and len(m):
+        add_face_scores(add, m, R, voxel_um, origin_um, shape, diameter_um)
     if jumps is not None:
         add_jump_scores(add, positions, truth, jumps, m, jump_D, ambiguous_D)
     return Score(pd.DataFrame(out), m)
@@ -267,6 +273,48 @@ def add_isbi_scores(add, positions, scored_truth, unscored_found, gate_um):
     add("isbi_tracks_truth", s.n_truth_tracks)
     add("isbi_tracks_found", s.n_found_tracks)
     add("isbi_tracks_spurious", s.n_spurious)
+
+
+#: bins of :func:`add_face_scores`: distance of the true centre to the nearest face, in R (< 0: outside)
+FACE_BINS = (("out", -np.inf, 0.0), ("0_05", 0.0, 0.5), ("05_1", 0.5, 1.0), ("whole", 1.0, np.inf))
+
+
+def face_distance_R(centres_zyx, R, voxel_um, origin_um, shape) -> np.ndarray:
+    """Signed distance of each centre to the nearest face of the imaged box, in R (negative outside).
+
+    The box spans half a voxel beyond the first and last voxel centres of every axis.
+    """
+    c = np.asarray(centres_zyx, float).reshape(-1, 3)
+    vox, org = np.asarray(voxel_um, float), np.asarray(origin_um, float)
+    lo = org - 0.5 * vox
+    hi = org + (np.asarray(shape, float) - 0.5) * vox
+    return np.minimum(c - lo, hi - c).min(axis=1) / R
+
+
+def add_face_scores(add, m, R, voxel_um, origin_um, shape, diameter_um):
+    """Accuracy and calibration against the distance of the true centre to the nearest face.
+
+    Every matched bead counts here, the beads cut by a face (and those whose centre lies outside the
+    volume, which detection does not score) included: ``face_{bin}_n``, ``face_{bin}_calib`` (the root mean square
+    of error / sigma over the three axes together: 1 when the reported sigmas are right, bias included),
+    ``face_{bin}_rmse_D`` (over the three axes) for the bins of :data:`FACE_BINS`, and
+    ``n_over_5sigma``, the matched beads with an error above 5 sigma along some axis.
+    """
+    t = m[["true_z_um", "true_y_um", "true_x_um"]].to_numpy(float)
+    d = face_distance_R(t, R, voxel_um, origin_um, shape)
+    e = m[["ez_um", "ey_um", "ex_um"]].to_numpy(float)
+    sg = m[["sigma_z_um", "sigma_y_um", "sigma_x_um"]].to_numpy(float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        nrm = np.where(np.isfinite(sg) & (sg > 0), e / sg, np.nan)
+    for name, a, b in FACE_BINS:
+        sel = (d >= a) & (d < b)
+        add(f"face_{name}_n", int(sel.sum()))
+        z = nrm[sel].ravel()
+        z = z[np.isfinite(z)]
+        add(f"face_{name}_calib", float(np.sqrt(np.mean(z**2))) if len(z) > 2 else math.nan)
+        add(f"face_{name}_rmse_D", float(np.sqrt(np.mean(e[sel] ** 2))) / diameter_um if sel.any() else math.nan,
+            "D")
+    add("n_over_5sigma", int(np.sum(np.nan_to_num(np.abs(nrm), nan=0.0).max(axis=1) > 5.0)))
 
 
 def add_crb(add, render_params, ms):

@@ -161,7 +161,8 @@ def validate(seqdir, out=None, *, config=None, progress: bool = True,
     res = track(seq, out, config=config, progress=progress, overwrite=overwrite)
     seconds = time.perf_counter() - t0
     sc = score(res.positions, truth, diameter_um=seq.diameter_um or DIAMETER_UM, voxel_um=seq.voxel_um,
-               origin_um=seq.origin_um, jumps=res.jumps, render_params=params)
+               origin_um=seq.origin_um, jumps=res.jumps, render_params=params,
+               shape=None if seq.is_section else seq.shape)
     with atomic_path(out / "score.csv") as tmp:
         sc.table.to_csv(tmp, index=False)
     with atomic_path(out / "matches.parquet") as tmp:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import warnings
 
 import numpy as np
 import pandas as pd
@@ -17,6 +18,7 @@ import pytest
 import tifffile
 
 from tapjump.cli import main
+from tapjump.tracking.config import AccuracyWarning
 from tapjump.tracking.geometry import Geometry
 from tapjump.tracking.refine import model_image
 
@@ -247,7 +249,9 @@ def test_blank_saturated_and_2d_images_are_diagnosed(tmp_path, capsys):
     sat = _plain_stack(_centres()[0], 0)
     sat[:, :40] = 65535
     tifffile.imwrite(tmp_path / "sat.tif", sat)
-    assert main(["track", str(tmp_path / "sat.tif"), "--out", str(tmp_path / "s")] + TRACK) == 0
+    with warnings.catch_warnings():   # a seed refined on it adds the fit's own saturation warning; the diagnosis
+        warnings.simplefilter("ignore", AccuracyWarning)                       # is what is tested here
+        assert main(["track", str(tmp_path / "sat.tif"), "--out", str(tmp_path / "s")] + TRACK) == 0
     assert "saturated: 26.7 % of the voxels" in capsys.readouterr().out
     section = _plain_stack(_centres()[0], 0)[20]
     tifffile.imwrite(tmp_path / "section.tif", section)

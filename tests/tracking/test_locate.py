@@ -130,3 +130,27 @@ def test_a_fitted_psf_width_on_a_search_limit_is_warned_about():
     assert len(msgs) == 2 and [str(w.message) for w in caught] == msgs
     assert "sigma_z = 72 um ended on its upper limit (3 voxels along z)" in msgs[0] and "z step" in msgs[0]
     assert "sigma_xy = 0.5 um ended on its lower limit (0.05 voxels along x)" in msgs[1]
+
+
+def test_a_cap_beyond_the_top_face_is_found_and_its_neighbour_below_stays_unbiased():
+    # the box spans z in [-12, 1284] um; bead 1 lies 0.67 R above the top face, touching bead 0 below it
+    top = SHAPE[0] * VOX[0] - 0.5 * VOX[0]
+    c = np.array([[top - 0.8 * R, 900.0, 700.0], [top + 0.67 * R, 900.0, 700.0 + 439.0], [330.0, 400.0, 400.0]])
+    img = _image(c, seed=4)
+    found = {}
+    for mv in (0.12, 0.35):
+        res = _locate(img, config=TrackConfig(psf_sigma_um=PSF, min_visible=mv))
+        err, idx = _match(res.beads, c)
+        found[mv] = (res.beads.reset_index(drop=True), err, idx)
+    beads, err, idx = found[0.12]
+    assert sorted(idx) == [0, 1, 2]
+    cap = beads.index[idx == 1][0]
+    assert beads.loc[cap, "edge"] and beads.loc[cap, "visible"] < 0.3
+    sig = beads[["sigma_z_um", "sigma_y_um", "sigma_x_um"]].to_numpy()
+    assert np.all(np.abs(err) < 4 * sig)                      # the cap too: its error within its (larger) sigma
+    below = beads.index[idx == 0][0]
+    # without the cap in the model (min_visible 0.35 does not seed it) the bead below is pulled off in z
+    beads35, err35, idx35 = found[0.35]
+    assert 1 not in set(idx35)
+    z35 = abs(err35[list(idx35).index(0), 0])
+    assert z35 > 5 * sig[below, 0] and abs(err[below, 0]) < 3 * sig[below, 0]

@@ -155,3 +155,34 @@ def test_single_sections_are_matched_in_the_plane_and_score_height_and_sign():
     assert v["section_sign_right"] == pytest.approx(2 / 3)
     assert v["section_abs_h_rmse_D"] == pytest.approx(np.sqrt(9.0 / 3) / 600.0)
     assert v["section_h_rmse_D"] == pytest.approx(np.sqrt((400.0**2 + 9.0) / 3) / 600.0)
+
+
+def test_face_scores_bin_beads_by_the_distance_of_their_centre_to_the_nearest_face():
+    # a 100 x 250 x 250 stack of 24 x 12 x 12 um voxels: the box spans [-12, 2388] in z, [-6, 2994] in y and x
+    shape, vox, org, R = (100, 250, 250), (24.0, 12.0, 12.0), (0.0, 0.0, 0.0), 0.5 * D
+    mid = 1494.0
+    # distance to the top face (z = 2388) in R: outside, in [0, 0.5), in [0.5, 1), whole (the middle)
+    dist_R = {"out": [-0.6, -0.2], "0_05": [0.1, 0.3, 0.45], "05_1": [0.7], "whole": [1.6, 2.0, 3.0, 3.5]}
+    rows = []
+    for name, ds in dist_R.items():
+        for d in ds:
+            rows.append({"tap": 0, "particle": len(rows), "x_um": mid + 900 * (len(rows) % 2), "y_um": mid,
+                         "z_um": 2388.0 - d * R, "r_um": R, "visible": 1.0 if d > 0 else 0.2, "d_D": np.nan,
+                         "jumped": False})
+    t = pd.DataFrame(rows)
+    # x = 2394 lies 2 R from the far x face, y and the other z face farther: the top face is the nearest below 2 R
+    f = _as_found(t, sigma=2.0)
+    e = np.where(t["z_um"] > 2388.0 - R, 6.0, 2.0)          # cut or outside: 3 sigma; whole: 1 sigma
+    f["z_um"] = t["z_um"] + e
+    f.loc[0, "x_um"] += 11.0                                  # one error of 5.5 sigma (outside bead)
+    s = score(f, t, diameter_um=D, voxel_um=vox, origin_um=org, shape=shape)
+    assert [s.value(f"face_{b}_n") for b in ("out", "0_05", "05_1", "whole")] == [2, 3, 1, 4]
+    # whole beads: error/sigma 1 in z, 0 in x and y -> rms over the three axes sqrt(1/3)
+    assert s.value("face_whole_calib") == pytest.approx(np.sqrt(1 / 3))
+    assert s.value("face_0_05_calib") == pytest.approx(np.sqrt(3.0))     # 3 sigma in z only
+    assert s.value("face_out_calib") == pytest.approx(np.sqrt((9 * 2 + 5.5**2) / 6))
+    assert s.value("face_whole_rmse_D") == pytest.approx(np.sqrt(4 / 3) / D)
+    assert s.value("n_over_5sigma") == 1
+    assert s.value("face_05_1_calib") == pytest.approx(np.sqrt(3.0))
+    # without the shape there are no face scores
+    assert "face_out_n" not in set(score(f, t, diameter_um=D, voxel_um=vox, origin_um=org).table["metric"])

@@ -447,7 +447,7 @@ def _score_row(positions, truth, seq, params, jumps=None) -> dict:
 
     D = seq.diameter_um or DIAMETER_UM
     sc = score(positions, truth, diameter_um=D, voxel_um=seq.voxel_um, origin_um=seq.origin_um, jumps=jumps,
-               render_params=params)
+               render_params=params, shape=None if seq.is_section else seq.shape)
     t = sc.table.set_index("metric")["value"]
 
     def g(k):
@@ -461,6 +461,16 @@ def _score_row(positions, truth, seq, params, jumps=None) -> dict:
     r["rmse_over_crb_z"] = g("rmse_over_crb_z")
     r["disp_rmse_x_D"] = g("disp_rmse_x_D")
     r["jump_recall"] = g("jump_recall")
+    # calibration: error / sigma per axis and sigma quartile (its smallest and largest), on the beads cut by
+    # a face or centred outside the volume, and the errors above 5 sigma (nan for trackpy: no sigmas)
+    cal = [g(f"calib_{a}_q{k}") for a in "xyz" for k in range(1, 5)]
+    cal = [v for v in cal if math.isfinite(v)]
+    r["calib_min"] = min(cal) if cal else math.nan
+    r["calib_max"] = max(cal) if cal else math.nan
+    cut = [(g(f"face_{b}_n"), g(f"face_{b}_calib")) for b in ("out", "0_05", "05_1")]
+    cut = [(n, c) for n, c in cut if n > 0 and math.isfinite(c)]
+    r["calib_cut"] = math.sqrt(sum(n * c * c for n, c in cut) / sum(n for n, _ in cut)) if cut else math.nan
+    r["n_over_5sigma"] = g("n_over_5sigma") if cal else math.nan
     return r
 
 
@@ -536,13 +546,13 @@ def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
 COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "read_s",
            "link_s",
            "recall", "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
-           "disp_rmse_x_D", "jump_recall", "pareto", "stack_mib", "peak_rss_mib", "load_before", "load_after",
+           "disp_rmse_x_D", "jump_recall", "calib_min", "calib_max", "calib_cut", "n_over_5sigma", "pareto", "stack_mib", "peak_rss_mib", "load_before", "load_after",
            "finished_utc", "modes", "config",
            "skipped_fraction", "first_tap_stage_s", "later_tap_stage_s", "warnings"]
 
 #: the columns of the markdown table
 MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "read_s", "recall", "precision", "rmse_x_D",
-              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "pareto", "stack_mib", "peak_rss_mib", "repeats",
+              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "calib_min", "calib_max", "calib_cut", "pareto", "stack_mib", "peak_rss_mib", "repeats",
               "load_before"]
 
 
