@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 
-from tapjump.conventions import DIAMETER_UM
 
 
 def _track(args) -> int:
@@ -16,8 +15,7 @@ def _track(args) -> int:
     seq = open_sequence(args.seq, voxel_um=args.voxel_um, diameter_um=args.diameter_um, channel=args.channel,
                         axes=args.axes)
     psf = tuple(args.psf_um) if args.psf_um else None
-    preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin,
-                            radius_um=0.5 * (args.diameter_um or seq.diameter_um or DIAMETER_UM), voxel_um=seq.voxel_um)
+    preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin)
     cfg = TrackConfig(diameter_um=args.diameter_um, workers=args.workers, psf_sigma_um=psf,
                       warm_start=not args.cold, stride=args.stride, z_floor_um=args.floor_um, **preset)
     res = track(seq, args.out, config=cfg, progress=not args.quiet, scheduler=args.scheduler, csv=args.csv,
@@ -99,12 +97,13 @@ def register(sub) -> None:
                    help="refine on every S-th row and column (~S^2 faster refinement, errors ~S times larger; "
                         "default 1)")
     p.add_argument("--fast", action="store_true",
-                   help="the fast preset (tapjump.tracking.config.FAST): fits on block means of ~R/6 (--fit-bin auto), "
-                        "2 cold sweeps, 1 warm sweep, no settling; ~9x faster, errors ~2x the default's")
+                   help="the fast preset (tapjump.tracking.config.FAST): fits on block means of R/6 whatever the "
+                        "PSF (2,4,4 for 600 um beads on 24x12x12 um voxels), 2 cold sweeps, 1 warm sweep, no "
+                        "settling; ~2x faster than the defaults, errors ~2x theirs, sigmas too small")
     p.add_argument("--fit-bin", type=_ints(3, auto=True), metavar="BZ,BY,BX",
-                   help="refine on block means of BZ x BY x BX voxels, or 'auto' (blocks of ~R/6: 2,4,4 for 600 "
-                        "um beads on 24x12x12 um voxels): every photon kept, ~30x faster refinement, errors "
-                        "~1.5-2x the default's (default 1,1,1)")
+                   help="refine on block means of BZ x BY x BX voxels; 1,1,1: every voxel; default 'auto': blocks "
+                        "of at most R/6 and two PSF widths per axis (2,2,2 for 600 um beads on 24x12x12 um voxels "
+                        "with a 24/12 um PSF), chosen on the first tap and recorded in run.json")
     p.add_argument("--floor-um", type=float, metavar="Z",
                    help="single sections: height of the container floor in the image frame, µm (no bead centre "
                         "lies below Z + R, which decides the side of the deep beads); default: the sequence's "

@@ -11,43 +11,83 @@ from tapjump.errors import ParameterError
 
 
 
-def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0) -> tuple[int, int, int]:
-    """Block sizes (z, y, x) in voxels for :func:`fit_grid`: blocks of at most ``block_R`` bead radii per axis.
+def auto_fit_bin(radius_um: float, voxel_um, block_R: float = 1.0 / 6.0, psf_sigma_um=None,
+                 block_psf: float = 2.0) -> tuple[int, int, int]:
+    """Block sizes (z, y, x) in voxels for :func:`fit_grid`: at most ``block_R`` bead radii and, with the PSF
+    known, at most ``block_psf`` PSF widths per axis.
 
-    R/6 gives (2, 4, 4) for 600 µm beads on 24 x 12 x 12 µm voxels and (1, 2, 2)
-    on 48 x 24 x 24 µm voxels; (1, 1, 1) where the voxels are already that coarse.
+    The model takes a block's integration as a Gaussian blur of the same variance (``d^2 / 12``); that holds
+    while a block is no wider than about two PSF widths.  On the ``realistic`` bench scene (sigma 24 / 12 µm
+    in z / xy on 24 x 12 x 12 µm voxels, 2 taps, PSF given, settling sweeps) blocks of 2 x 4 x 4 voxels
+    (48 µm laterally: four lateral PSF widths) gave error/sigma up to 1.41 in x, 2 x 2 x 2 voxels 0.85-1.18
+    at a centre RMSE of 0.00012 D (single voxels: 0.00011 D).
+
+    R/6 alone gives (2, 4, 4) for 600 µm beads on 24 x 12 x 12 µm voxels and (1, 2, 2) on 48 x 24 x 24 µm;
+    with that PSF (sigma_z, sigma_xy) = (24, 12) µm the first becomes (2, 2, 2); (1, 1, 1) where the voxels
+    are already that coarse.
+
+    Parameters
+    ----------
+    radius_um : float
+        Bead radius R, µm.
+    voxel_um : (float, float, float)
+        Voxel size (dz, dy, dx), µm.
+    block_R : float
+        Largest block side in bead radii.
+    psf_sigma_um : (float, float) or None
+        PSF widths (sigma_z, sigma_xy), µm; None: the radius bound only.
+    block_psf : float
+        Largest block side in PSF widths of its axis.
     """
-    return tuple(int(max(1, math.floor(block_R * float(radius_um) / float(v) + 1e-9))) for v in voxel_um)
+    side = [block_R * float(radius_um)] * 3
+    if psf_sigma_um is not None and all(float(v) > 0 for v in psf_sigma_um):
+        sz, sxy = (float(v) for v in psf_sigma_um)
+        side = [min(a, block_psf * b) for a, b in zip(side, (sz, sxy, sxy))]
+    return tuple(int(max(1, math.floor(a / float(v) + 1e-9))) for a, v in zip(side, voxel_um))
+
+
+#: the named block rules of ``TrackConfig.fit_bin``: at most R/6 and two PSF widths per axis, or R/6 alone
+FIT_BIN_RULES = ("auto", "coarse")
+
+
+def resolve_fit_bin(fit_bin, radius_um: float, voxel_um, psf_sigma_um=None) -> tuple[int, int, int]:
+    """The blocks a :class:`TrackConfig`'s ``fit_bin`` means for this grid: ``"auto"`` through
+    :func:`auto_fit_bin` with the PSF where it is known, ``"coarse"`` with the radius bound alone
+    (the ``--fast`` preset), else the three ints given."""
+    if fit_bin == "auto":
+        return auto_fit_bin(radius_um, voxel_um, psf_sigma_um=psf_sigma_um)
+    if fit_bin == "coarse":
+        return auto_fit_bin(radius_um, voxel_um)
+    return tuple(int(b) for b in fit_bin)
 
 
 class AccuracyWarning(UserWarning):
     """The tracker ran, but the scene limits its accuracy (coarse voxels, wide PSF, noise, saturation)."""
 
-__all__ = ["TrackConfig", "FAST", "preset_changes", "auto_fit_bin"]
+__all__ = ["TrackConfig", "FAST", "preset_changes", "auto_fit_bin", "resolve_fit_bin"]
 
-#: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of ~R/6 per axis
-#: (``"auto"``: :func:`auto_fit_bin`, 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two
-#: sweeps on a cold tap, one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation (psf given):
-#: centre RMSE 0.00020/0.00020/0.00029 D (defaults 0.00011/0.00010/0.00013) in 9.8 s of tracking.  Settling sweeps
-#: (``settle_sigma`` 1) give 0.00015/0.00015/0.00014 D and calibrated z sigmas in 12.3 s but cost the bench's warm
-#: taps 6-43 %, so the preset leaves them off (figures: docs/tracking.md, "The --fast preset").
-FAST = {"fit_bin": "auto", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
+#: The ``fast`` preset (``tapjump track --fast``, the bench's ``fast`` setting): fits on block means of R/6 per axis
+#: whatever the PSF (``"coarse"``: 2 x 4 x 4 voxels for 600 um beads on 24 x 12 x 12 um), two sweeps on a cold tap,
+#: one on a warm tap, no settling sweeps.  On the 22-tap ``realistic`` validation (PSF given, 2-core machine, one
+#: run): centre RMSE 0.00019/0.00020/0.00027 D and error/sigma up to 2.69 in 20.4 s of tracking, against
+#: 0.00011/0.00011/0.00014 D, error/sigma 1.00-1.10, in 40.0 s with the defaults (blocks of at most two PSF
+#: widths, ``"auto"``) and 0.00010/0.00010/0.00013 D in 173.0 s on single voxels (docs/tracking.md, "The
+#: --fast preset").
+FAST = {"fit_bin": "coarse", "n_sweeps": 2, "warm_sweeps": 1, "settle_sigma": 0.0}
 
 
-def preset_changes(*, fast: bool = False, fit_bin=None, radius_um: float, voxel_um) -> dict:
-    """TrackConfig fields for the ``--fast`` / ``--fit-bin`` options of a sequence with this bead radius and grid.
+def preset_changes(*, fast: bool = False, fit_bin=None) -> dict:
+    """TrackConfig fields for the ``--fast`` / ``--fit-bin`` options.
 
-    ``fast`` takes :data:`FAST`; ``fit_bin`` (three ints or ``"auto"``: blocks of
-    at most R/6, :func:`auto_fit_bin`) overrides its blocks;
-    neither gives ``{}`` (the defaults).
+    ``fast`` takes :data:`FAST`; ``fit_bin`` (three ints or ``"auto"``) overrides its blocks.
+    ``"auto"`` stays ``"auto"``: the tracker resolves it on the first tap (:func:`auto_fit_bin`, with
+    the PSF given or estimated there) and records the blocks in ``run.json`` (``scene.fit_bin``).
+    Neither option gives ``{}`` (the defaults).
     """
     changes = dict(FAST) if fast else {}
     if fit_bin is not None:
         changes["fit_bin"] = fit_bin
-    if changes.get("fit_bin") == "auto":
-
-        changes["fit_bin"] = auto_fit_bin(radius_um, voxel_um)
-    if "fit_bin" in changes:
+    if changes.get("fit_bin", "auto") not in FIT_BIN_RULES:
         changes["fit_bin"] = tuple(int(b) for b in changes["fit_bin"])
     return changes
 
@@ -151,13 +191,19 @@ class TrackConfig(Config):
         40 px and more) where speed matters more than the last factor in accuracy.
         With ``fit_bin`` > 1 the stride applies to the block means, and stage 2
         and the PSF fit sample every ``stride * max(fit_bin[1:])``-th row and column.
-    fit_bin : (int, int, int)
+    fit_bin : (int, int, int), "auto" or "coarse"
         The 3D refinement fits block means of ``fit_bin`` voxels (z, y, x)
         instead of single voxels (:func:`tapjump.tracking.refine.fit_grid`): every photon
-        counts, at ``prod(fit_bin)`` times fewer model evaluations.  (2, 4, 4) on
-        the ``realistic`` scene (24 x 12 x 12 µm voxels, 600 µm beads): centre
-        errors 1.2x those of (1, 1, 1) at 1/29 of the fit time, against 3.5x for
-        ``stride`` 4.  Blocks should stay well below the bead radius (<= R/6).
+        counts, at ``prod(fit_bin)`` times fewer model evaluations; the model takes
+        a block's integration as a Gaussian of the same variance, which holds for
+        blocks up to about two PSF widths.  ``"auto"`` (default): :func:`auto_fit_bin`
+        of the bead radius, the grid and the PSF (given, or estimated on the first
+        tap), at most R/6 and two PSF widths per axis, recorded in ``run.json`` as
+        ``scene.fit_bin``: 2 x 2 x 2 voxels on the ``realistic`` preset (24 x 12 x 12 µm
+        voxels, PSF 24 / 12 µm), where the 22-tap validation gives the centre errors
+        of single voxels within 10 % and calibrated sigmas at 1/4.3 of the time.
+        ``"coarse"``: R/6 alone (2 x 4 x 4 there: errors about twice those of single
+        voxels, sigmas too small by up to 2.7x); (1, 1, 1): single voxels.
     z_floor_um : float or None
         Height of the container floor in the image frame, µm (single sections only: a section does
         not show the floor, and no bead centre lies below ``z_floor_um + R``, which decides the
@@ -192,7 +238,7 @@ class TrackConfig(Config):
     settle_sigma: float = 1.0
     stride: int = 1
     z_floor_um: float | None = None
-    fit_bin: tuple[int, int, int] = (1, 1, 1)
+    fit_bin: tuple[int, int, int] | str = "auto"
 
     def __post_init__(self):
         def positive(name, allow_none=False):
@@ -219,10 +265,12 @@ class TrackConfig(Config):
         if self.z_floor_um is not None and not (isinstance(self.z_floor_um, (int, float))
                                                 and math.isfinite(self.z_floor_um)):
             raise ParameterError(f"z_floor_um={self.z_floor_um!r} must be a finite height in µm (or None)")
-        fb = tuple(self.fit_bin) if isinstance(self.fit_bin, (tuple, list)) else ()
-        if len(fb) != 3 or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 for b in fb):
-            raise ParameterError(f"fit_bin={self.fit_bin!r} must be three integers >= 1 (z, y, x), e.g. (2, 4, 4)")
-        object.__setattr__(self, "fit_bin", fb)
+        if self.fit_bin not in FIT_BIN_RULES:
+            fb = tuple(self.fit_bin) if isinstance(self.fit_bin, (tuple, list)) else ()
+            if len(fb) != 3 or not all(isinstance(b, int) and not isinstance(b, bool) and b >= 1 for b in fb):
+                raise ParameterError(f"fit_bin={self.fit_bin!r} must be three integers >= 1 (z, y, x), e.g. "
+                                     "(2, 2, 2), 'auto' or 'coarse'")
+            object.__setattr__(self, "fit_bin", fb)
         if self.jump_min_D < 0 or self.memory < 0 or self.cage_min_change < 0 or self.settle_sigma < 0:
             raise ParameterError("jump_min_D, memory, cage_min_change and settle_sigma must be >= 0")
 

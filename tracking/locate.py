@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 
 from . import _kernels as K
-from .config import AccuracyWarning, TrackConfig
+from .config import AccuracyWarning, TrackConfig, resolve_fit_bin
 from .detect import (
     Levels,
     bin_factors,
@@ -56,6 +56,7 @@ class SceneInfo:
     noise: tuple[float, float] | None = None   # voxel variance v0 + v1 (I - dark), ADU^2
     ghosts: list = field(default_factory=list)  # unexplained regions that fitted no bead: (centroid um, volume um^3)
     floor_searched: bool = False  # find_floor ran (a scene without a floor in view is not searched every tap)
+    fit_bin: tuple | None = None  # the refinement's blocks (z, y, x), resolved on the first tap (config "auto")
 
 
 @dataclass
@@ -237,6 +238,7 @@ def estimate_psf(image, centres, radii, geometry: Geometry, *, noise, start=(Non
 MIN_PX_PER_D = 20.0          # 12 px per D: 0.004 D errors; 25 px: 0.0007 D
 MAX_PSF_XY_D = 0.05          # sigma_xy 0.02 D: 0.0002 D errors; 0.1 D: 0.005 D
 MAX_SIGMA_D = 0.001          # the design target for centre errors
+SIGMA_MARGIN = 0.8           # warn from this fraction of it (3D): errors scatter 1.1-1.4x the bound
 MAX_SATURATED = 1e-3         # fraction of voxels at the top of the range
 
 
@@ -263,11 +265,12 @@ def accuracy_warnings(image, beads, geometry: Geometry, *, noise=None) -> list[s
                     f"bead edges blur into their neighbours and centre errors grow beyond 0.001 D above about "
                     f"{MAX_PSF_XY_D} D; check the focus and the objective's NA")
     if len(beads):
-        s = np.sqrt(beads[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].to_numpy(float) ** 2).max(axis=1)
+        # the 3D uncertainty of each centre, as the 3D error is measured against the target (bench stress)
+        s = np.sqrt((beads[["sigma_x_um", "sigma_y_um", "sigma_z_um"]].to_numpy(float) ** 2).sum(axis=1))
         med = float(np.nanmedian(s)) if np.isfinite(s).any() else math.nan
-        if med > MAX_SIGMA_D * D:
-            msgs.append(f"the median centre uncertainty is {med / D:.4f} D (target 0.001 D): the image is "
-                        "noise-limited; average more frames or raise the laser power")
+        if med > SIGMA_MARGIN * MAX_SIGMA_D * D:
+            msgs.append(f"noise-limited: the median 3D centre uncertainty is {med / D:.4f} D, near or above the "
+                        f"{MAX_SIGMA_D} D target; average more frames or raise the laser power")
     img = np.asarray(image)
     if img.size:
         level = img.max()
@@ -363,10 +366,21 @@ class _TapContext:
         t.geometry = geometry = geometry.replace(z_floor_um=scene.z_floor_um)
         t.psf = config.psf_sigma_um or (scene.psf_sigma_um if scene.psf_sigma_um != (0.0, 0.0) else None)
         t.sxy0, t.sz0 = effective_sigmas(t.psf or (voxel_um[0], voxel_um[2]), voxel_um)
-        # the refinement fits block means of config.fit_bin voxels (made once per tap); stage 2 and the PSF fit
-        # sample every step2-th row and column
-        t.step2 = int(config.stride) * max(int(b) for b in config.fit_bin[1:])
+        # the refinement fits block means of fit_bin voxels (made once per tap); stage 2 and the PSF fit sample
+        # every step2-th row and column ("auto" blocks before the PSF is known: those of the radius alone)
+        if scene.fit_bin is None and t.psf is not None:
+            scene.fit_bin = resolve_fit_bin(config.fit_bin, radius_um, voxel_um, t.psf)
+        blocks = scene.fit_bin or resolve_fit_bin(config.fit_bin, radius_um, voxel_um)
+        t.step2 = int(config.stride) * max(int(b) for b in blocks[1:])
         return t
+
+    @property
+    def fit_bin(self) -> tuple:
+        """The refinement's blocks (z, y, x): the scene's, resolved from ``config.fit_bin`` once the PSF is known."""
+        if self.scene.fit_bin is None:
+            psf = self.psf or (self.scene.psf_sigma_um if self.scene.psf_sigma_um != (0.0, 0.0) else None)
+            self.scene.fit_bin = resolve_fit_bin(self.config.fit_bin, self.radius_um, self.geometry.voxel_um, psf)
+        return self.scene.fit_bin
 
     def lap(self, name: str) -> None:
         """Add the seconds since the last lap to stage ``name``."""
@@ -380,9 +394,9 @@ class _TapContext:
         return self.geometry
 
     def grid(self):
-        """The stack as block means of ``config.fit_bin`` voxels (made once), with the tap's geometry binned."""
+        """The stack as block means of :attr:`fit_bin` voxels (made once), with the tap's geometry binned."""
         if self._grid is None:
-            self._grid = fit_grid(self.img, self.geometry, noise=self.scene.noise, factors=self.config.fit_bin,
+            self._grid = fit_grid(self.img, self.geometry, noise=self.scene.noise, factors=self.fit_bin,
                                   slice_means=self.slice_means)
         return self._grid
 
@@ -493,7 +507,7 @@ def _judge(t: _TapContext, r, c0, chi_prev):
     smaller while a smooth model error stays, so the excess in noise units grows n-fold.
     """
     cfg = t.config
-    allow2 = 1.0 + float(np.prod(cfg.fit_bin)) * (cfg.lost_chi**2 - 1.0)
+    allow2 = 1.0 + float(np.prod(t.fit_bin)) * (cfg.lost_chi**2 - 1.0)
     moved = np.linalg.norm(r.centres - c0, axis=1)
     med = float(np.nanmedian(r.rms)) if len(r.rms) else 1.0
     ref = np.fmax(med, np.nan_to_num(chi_prev, nan=med))

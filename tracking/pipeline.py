@@ -143,7 +143,8 @@ def _finished(parts: Path, tap: int) -> bool:
 
 def _scene_dict(scene: SceneInfo) -> dict:
     return {"container": scene.container.to_dict() if scene.container else None, "z_floor_um": scene.z_floor_um,
-            "psf_sigma_um": list(scene.psf_sigma_um), "noise": list(scene.noise) if scene.noise else None}
+            "psf_sigma_um": list(scene.psf_sigma_um), "noise": list(scene.noise) if scene.noise else None,
+            "fit_bin": list(scene.fit_bin) if scene.fit_bin else None}
 
 
 def _scene_from(info: dict) -> SceneInfo:
@@ -152,7 +153,8 @@ def _scene_from(info: dict) -> SceneInfo:
     c = s.get("container")
     return SceneInfo(container=Container(tuple(c["axis_yx_um"]), c["diameter_um"]) if c else None,
                      z_floor_um=s.get("z_floor_um"), psf_sigma_um=tuple(s.get("psf_sigma_um", (0.0, 0.0))),
-                     noise=tuple(s["noise"]) if s.get("noise") else None)
+                     noise=tuple(s["noise"]) if s.get("noise") else None,
+                     fit_bin=tuple(s["fit_bin"]) if s.get("fit_bin") else None)
 
 
 def _blocks(n: int, k: int) -> list[list[int]]:
@@ -287,7 +289,8 @@ def track(seq, out=None, *, config: TrackConfig | None = None, progress: bool = 
         "config": config.to_dict(),
         "scene": {"container": scene.get("container"),
                   "z_floor_um": _section_floor(seq, config) if seq.is_section else scene.get("z_floor_um"),
-                  "psf_sigma_um": scene.get("psf_sigma_um"), "noise_adu2": scene.get("noise")},
+                  "psf_sigma_um": scene.get("psf_sigma_um"), "noise_adu2": scene.get("noise"),
+                  "fit_bin": scene.get("fit_bin")},
         "taps": stats,
         "summary": {"n_positions": int(len(positions)), "n_particles": int(positions["particle"].nunique())
                     if len(positions) else 0, "n_jumps": int(len(jumps)), "empty_catalogue_reason": reason,

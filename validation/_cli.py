@@ -5,7 +5,6 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from tapjump.conventions import DIAMETER_UM
 
 #: ``tapjump bench NAME`` -> module exposing ``add_arguments(parser)`` and ``run(args) -> int``.
 BENCHMARKS = {
@@ -44,14 +43,9 @@ def _validate(args) -> int:
 
     from .validate import markdown_table, validate
 
-    preset = {}
-    if args.fast or args.fit_bin:
-        from tapjump.acquisition import open_sequence
-        from tapjump.tracking.config import preset_changes
+    from tapjump.tracking.config import preset_changes
 
-        seq = open_sequence(args.seq)
-        preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin, radius_um=0.5 * (seq.diameter_um or DIAMETER_UM),
-                                voxel_um=seq.voxel_um)
+    preset = preset_changes(fast=args.fast, fit_bin=args.fit_bin)
     cfg = TrackConfig(psf_sigma_um=args.psf_um, warm_start=not args.cold, workers=args.workers, stride=args.stride,
                       **preset)
     res = validate(args.seq, args.out, config=cfg, progress=not args.quiet, overwrite=args.overwrite)

@@ -289,8 +289,10 @@ def test_track_cli_fast_preset_records_its_settings(tmp_path, capsys):
 
     seq = _write(tmp_path, _scene(n_taps=2))
     assert main(["track", str(seq), "--out", str(tmp_path / "out"), "--fast", "--psf-um", "24,12", "-q"]) == 0
-    cfg = json.loads((tmp_path / "out" / "run.json").read_text())["config"]
-    # fit_bin 'auto': blocks of at most R/6 = 50 um on 24 x 12 x 12 um voxels
-    assert cfg["fit_bin"] == [2, 4, 4] and cfg["warm_sweeps"] == 1 and cfg["n_sweeps"] == 2
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    cfg = run["config"]
+    # fit_bin 'coarse', resolved on the first tap: blocks of at most R/6 = 50 um on 24 x 12 x 12 um voxels
+    assert cfg["fit_bin"] == "coarse" and run["scene"]["fit_bin"] == [2, 4, 4]
+    assert cfg["warm_sweeps"] == 1 and cfg["n_sweeps"] == 2
     assert cfg["settle_sigma"] == 0.0
     assert "16 positions of 8 beads" in capsys.readouterr().out

@@ -228,12 +228,27 @@ def test_fit_grid_is_block_means_with_their_grid_and_noise():
     assert same.image is img and same.noise == (8.0, 4.0)
 
 
-def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius():
-    from tapjump.tracking.config import auto_fit_bin
+def test_auto_fit_bin_keeps_blocks_below_a_sixth_of_the_radius_and_two_psf_widths():
+    from tapjump.errors import ParameterError
+    from tapjump.tracking.config import TrackConfig, auto_fit_bin, preset_changes, resolve_fit_bin
 
     assert auto_fit_bin(300.0, (24.0, 12.0, 12.0)) == (2, 4, 4)
     assert auto_fit_bin(300.0, (48.0, 24.0, 24.0)) == (1, 2, 2)
     assert auto_fit_bin(300.0, (60.0, 60.0, 60.0)) == (1, 1, 1)
+    # with the PSF (sigma_z, sigma_xy): at most two widths per axis
+    assert auto_fit_bin(300.0, (24.0, 12.0, 12.0), psf_sigma_um=(24.0, 12.0)) == (2, 2, 2)
+    assert auto_fit_bin(300.0, (24.0, 12.0, 12.0), psf_sigma_um=(10.0, 30.0)) == (1, 4, 4)
+    assert auto_fit_bin(300.0, (24.0, 12.0, 12.0), psf_sigma_um=(0.0, 0.0)) == (2, 4, 4)   # unknown: R only
+    assert resolve_fit_bin("auto", 300.0, (24.0, 12.0, 12.0), (24.0, 12.0)) == (2, 2, 2)
+    assert resolve_fit_bin([1, 2, 3], 300.0, (24.0, 12.0, 12.0), (24.0, 12.0)) == (1, 2, 3)
+    # the presets keep "auto" for the tracker to resolve; a config round-trips it
+    assert preset_changes(fast=True)["fit_bin"] == "coarse" and preset_changes(fit_bin=[2, 2, 2]) == {"fit_bin": (2, 2, 2)}
+    assert resolve_fit_bin("coarse", 300.0, (24.0, 12.0, 12.0), (24.0, 12.0)) == (2, 4, 4)
+    assert TrackConfig().fit_bin == "auto" and preset_changes(fit_bin="auto") == {"fit_bin": "auto"}
+    cfg = TrackConfig(fit_bin="auto")
+    assert TrackConfig.from_dict(cfg.to_dict()).fit_bin == "auto"
+    with pytest.raises(ParameterError, match="'auto'"):
+        TrackConfig(fit_bin="big")
 
 
 def test_fits_on_block_means_beat_striding_and_stay_calibrated():

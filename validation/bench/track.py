@@ -68,18 +68,23 @@ SCENES = {
 
 #: tracker setting name -> TrackConfig fields changed from the defaults ("psf" is replaced by the scene's PSF)
 SETTINGS = {
+    # the defaults fit block means of at most R/6 and two PSF widths per axis ("auto": 2 x 2 x 2 voxels on the
+    # 24 x 12 x 12 um scenes)
     "default": {},
     "psf given": {"psf_sigma_um": "psf"},
+    "single voxels": {"fit_bin": (1, 1, 1)},
+    "single voxels, psf given": {"fit_bin": (1, 1, 1), "psf_sigma_um": "psf"},
     "cold": {"warm_start": False},
-    "stride 2": {"stride": 2},
-    # fits on block means of ~R/6 per axis ("auto": 2 x 4 x 4 voxels on the 24 x 12 x 12 um scenes), two cold
-    # sweeps, one warm sweep, no settling sweeps: ~30x fewer voxel evaluations per sweep
+    "stride 2": {"stride": 2, "fit_bin": (1, 1, 1)},
+    # fits on block means of R/6 per axis whatever the PSF ("coarse": 2 x 4 x 4 voxels here), two cold sweeps,
+    # one warm sweep, no settling sweeps
     "fast": dict(_FAST),
     "fast, psf given": {**_FAST, "psf_sigma_um": "psf"},
-    "stride 4": {"stride": 4, "warm_sweeps": 1, "n_sweeps": 2, "settle_sigma": 1.0},   # fast by stride, not block means
+    "stride 4": {"stride": 4, "fit_bin": (1, 1, 1), "warm_sweeps": 1, "n_sweeps": 2,
+                 "settle_sigma": 1.0},   # fast by stride, not block means
     "one warm sweep": {"warm_sweeps": 1},
     "psf given, every sweep": {"psf_sigma_um": "psf", "still_sigma": 0.0},   # no bead kept after its first sweep
-    "accurate": {"n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
+    "accurate": {"fit_bin": (1, 1, 1), "n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
 
 #: trackpy variants: the plain recipe and the tuned one (see :func:`trackpy_baseline`)
@@ -436,8 +441,7 @@ def tracker_config(setting: str, render_params):
     if changes.get("psf_sigma_um") == "psf":
         sxy, sz = render_params.psf_sigmas_um
         changes["psf_sigma_um"] = (float(sz), float(sxy))
-    changes.update(preset_changes(fit_bin=changes.get("fit_bin"), radius_um=0.5 * render_params.diameter_um,
-                                  voxel_um=render_params.voxel_um))
+    changes.update(preset_changes(fit_bin=changes.get("fit_bin")))
     return TrackConfig(**changes)
 
 

@@ -68,10 +68,12 @@ def test_accurate_cases_reach_the_design_target_near_the_bound(name):
 
 
 def test_lost_accuracy_is_measured_against_the_bound_and_warned():
-    """SNR 2 keeps every bead at the bound; 8 px beads keep them all but miss the target by 25x (3x the CRB)
+    """SNR 2 keeps every bead near the bound (0.00093 D, about the 0.001 D target: the tracker warns that it
+    is noise-limited); 8 px beads keep them all but miss the target by 25x (3x the CRB)
     and the tracker says so (AccuracyWarning: coarse voxels); a 0.1 D PSF is warned about too."""
     snr2, px8, psf = _row("SNR 2"), _row("bead 8 px"), _row("PSF sigma_xy 0.1 D")
-    assert snr2["status"] == "ok" and snr2["recall"] == 1.0 and snr2["rmse_over_crb"] < 1.5
+    assert snr2["status"] in ("ok", "warned") and snr2["recall"] == 1.0 and snr2["rmse_over_crb"] < 1.5
+    assert "noise-limited" in str(snr2["warnings"])
     assert px8["recall"] == 1.0 and px8["rmse_D"] > 0.01 and px8["rmse_over_crb"] > 1.0
     assert px8["status"] == "warned" and "px (D / lateral voxel)" in px8["warnings"]
     assert psf["status"] == "warned" and "the PSF is wide" in psf["warnings"]
