@@ -368,9 +368,7 @@ class _TapContext:
         t.sxy0, t.sz0 = effective_sigmas(t.psf or (voxel_um[0], voxel_um[2]), voxel_um)
         # the refinement fits block means of fit_bin voxels (made once per tap); stage 2 and the PSF fit sample
         # every step2-th row and column ("auto" blocks before the PSF is known: those of the radius alone)
-        if scene.fit_bin is None and t.psf is not None:
-            scene.fit_bin = resolve_fit_bin(config.fit_bin, radius_um, voxel_um, t.psf)
-        blocks = scene.fit_bin or resolve_fit_bin(config.fit_bin, radius_um, voxel_um)
+        blocks = t.fit_bin if (scene.fit_bin or t.psf) else resolve_fit_bin(config.fit_bin, radius_um, voxel_um)
         t.step2 = int(config.stride) * max(int(b) for b in blocks[1:])
         return t
 

@@ -690,7 +690,8 @@ class _ResumePool:
         self.root = root
         self.seq = _plain_taps(root / "seq", seeds=range(10, 13))
         base = TrackConfig(diameter_um=600.0, psf_sigma_um=(48.0, 24.0))
-        self.configs = {"default": base, "fast": base.replace(**preset_changes(fast=True)), "cold": base.replace(warm_start=False)}
+        self.configs = {"default": base, "fast": base.replace(**preset_changes(fast=True)),
+                        "cold": base.replace(warm_start=False)}
         self.reference = {}
         for name, cfg in self.configs.items():
             ref = track(self.open(), root / f"reference-{name}", config=cfg, progress=False)

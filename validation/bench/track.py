@@ -550,13 +550,15 @@ def _trackpy_row(seq, truth, params, variant, cfg: BenchTrackConfig) -> dict:
 COLUMNS = ["scene", "shape", "taps", "repeats", "method", "first_tap_s", "later_tap_s", "s_per_stack", "read_s",
            "link_s",
            "recall", "precision", "rmse_x_D", "rmse_y_D", "rmse_z_D", "rmse_D", "rmse_over_crb_x", "rmse_over_crb_z",
-           "disp_rmse_x_D", "jump_recall", "calib_min", "calib_max", "calib_cut", "n_over_5sigma", "pareto", "stack_mib", "peak_rss_mib", "load_before", "load_after",
+           "disp_rmse_x_D", "jump_recall", "calib_min", "calib_max", "calib_cut", "n_over_5sigma", "pareto",
+           "stack_mib", "peak_rss_mib", "load_before", "load_after",
            "finished_utc", "modes", "config",
            "skipped_fraction", "first_tap_stage_s", "later_tap_stage_s", "warnings"]
 
 #: the columns of the markdown table
 MD_COLUMNS = ["scene", "shape", "method", "first_tap_s", "later_tap_s", "read_s", "recall", "precision", "rmse_x_D",
-              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "calib_min", "calib_max", "calib_cut", "pareto", "stack_mib", "peak_rss_mib", "repeats",
+              "rmse_y_D", "rmse_z_D", "rmse_over_crb_x", "calib_min", "calib_max", "calib_cut", "pareto", "stack_mib",
+              "peak_rss_mib", "repeats",
               "load_before"]
 
 
