@@ -84,6 +84,7 @@ SETTINGS = {
                  "settle_sigma": 1.0},   # fast by stride, not block means
     "one warm sweep": {"warm_sweeps": 1},
     "psf given, every sweep": {"psf_sigma_um": "psf", "still_sigma": 0.0},   # no bead kept after its first sweep
+    "single voxels, psf given, every sweep": {"fit_bin": (1, 1, 1), "psf_sigma_um": "psf", "still_sigma": 0.0},
     "accurate": {"fit_bin": (1, 1, 1), "n_sweeps": 5, "n_iter": 16, "warm_sweeps": 2},
 }
 
