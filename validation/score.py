@@ -282,12 +282,13 @@ FACE_BINS = (("out", -np.inf, 0.0), ("0_05", 0.0, 0.5), ("05_1", 0.5, 1.0), ("wh
 def face_distance_R(centres_zyx, R, voxel_um, origin_um, shape) -> np.ndarray:
     """Signed distance of each centre to the nearest face of the imaged box, in R (negative outside).
 
-    The box spans half a voxel beyond the first and last voxel centres of every axis.
+    The box is the tracker's (:meth:`tapjump.tracking.geometry.Geometry.bounds`): half a voxel beyond the
+    first and last voxel centres of every axis.
     """
+    from tapjump.tracking.geometry import Geometry
+
     c = np.asarray(centres_zyx, float).reshape(-1, 3)
-    vox, org = np.asarray(voxel_um, float), np.asarray(origin_um, float)
-    lo = org - 0.5 * vox
-    hi = org + (np.asarray(shape, float) - 0.5) * vox
+    lo, hi = Geometry(voxel_um, origin_um).bounds(shape)
     return np.minimum(c - lo, hi - c).min(axis=1) / R
 
 
